@@ -1,0 +1,48 @@
+# Every target bootstraps .venv on first use, so on a fresh machine `make sim` and `make test`
+# are the only commands a user types.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+# Forwarded to `pcnnpose sim`, e.g. make sim ARGS="--frames 8 --images out/img"
+ARGS   ?=
+
+.PHONY: all sim test test-fast verilog synth bitstream bench lint venv clean
+
+all: test
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip 2>/dev/null || true
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $@
+
+venv: $(STAMP)
+
+sim: $(STAMP)
+	$(BIN)/pcnnpose sim $(ARGS)
+
+test: $(STAMP)
+	PYTHONWARNINGS=error $(BIN)/python -m pytest -q $(ARGS)
+
+# The quick loop: everything but the full-size co-simulations.
+test-fast: $(STAMP)
+	PYTHONWARNINGS=error $(BIN)/python -m pytest -q -m 'not slow' $(ARGS)
+
+verilog: $(STAMP)
+	$(BIN)/pcnnpose verilog --out build/verilog $(ARGS)
+
+synth: $(STAMP)
+	$(BIN)/pcnnpose synth --top pcnn --json build/synth-pcnn.json $(ARGS)
+
+bitstream: $(STAMP)
+	$(BIN)/pcnnpose bitstream --board ulx3s-85f --out build/bitstream $(ARGS)
+
+bench: $(STAMP)
+	$(BIN)/pcnnpose bench --json build/bench.json $(ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check hw golden sim tests
+
+clean:
+	rm -rf build .pytest_cache
