@@ -1,0 +1,61 @@
+"""Stream payloads and memory words, defined once and shared by the hardware, the host and tests.
+
+Pack and unpack with the layouts (``layout.const({...}).as_value().value`` / :func:`unpack`);
+never with hand-written bit offsets.
+"""
+
+from amaranth.lib import data
+
+from golden.params import PcnnParams
+
+__all__ = ["depth_in_layout", "pcnn_word_layout", "pcnn_out_layout", "pcnn_summary_layout",
+           "ramp_layout", "field_offsets"]
+
+
+#: One depth pixel of the input stream, raster order; ``first`` on pixel 0, ``last`` on the final.
+depth_in_layout = data.StructLayout({
+    "depth": 16,
+    "first": 1,
+    "last": 1,
+})
+
+
+def pcnn_word_layout(params: PcnnParams):
+    """A pixel of the PCNN frame store: stimulus, firing time and segment label."""
+    return data.StructLayout({
+        "s": 8,
+        "t": params.t_bits,
+        "lab": params.seg_bits,
+    })
+
+
+def pcnn_out_layout(params: PcnnParams):
+    """One pixel of the PCNN result stream: firing time and canonical segment id."""
+    return data.StructLayout({
+        "t": params.t_bits,
+        "seg": params.seg_bits,
+        "first": 1,
+        "last": 1,
+    })
+
+
+def ramp_layout(params: PcnnParams):
+    """An entry of the threshold-ramp table: first spontaneous and first linking iteration."""
+    return data.StructLayout({"t0": params.t_bits, "t1": params.t_bits})
+
+
+#: Per-frame summary of the PCNN stage.
+pcnn_summary_layout = data.StructLayout({
+    "sweeps": 8,        # relaxation sweeps used, the first (ingest) sweep included
+    "converged": 1,     # 0: max_sweeps ran out; the outputs are the state reached
+    "short": 1,         # the frame ended early (`last` too soon or a new `first`)
+    "long": 1,          # the final pixel had no `last`
+    "dropped": 16,      # beats dropped while waiting for this frame's `first` (saturating)
+    "cycles": 32,       # clock cycles from the first pixel accepted to the last pixel sent
+    "stalls": 32,       # of those, cycles lost to input gaps and output backpressure
+})
+
+
+def field_offsets(layout):
+    """``{name: (offset, width)}`` of a flat StructLayout, for host-side numpy (un)packing."""
+    return {name: (f.offset, f.width) for name, f in layout}
