@@ -20,7 +20,16 @@ from golden.pcnn import first_times
 from .layouts import (depth_in_layout, pcnn_out_layout, pcnn_summary_layout,
                       pcnn_word_layout, ramp_layout)
 
-__all__ = ["Neuron", "DelayLine", "PcnnEngine", "stimulus_of"]
+__all__ = ["Neuron", "DelayLine", "PcnnEngine", "stimulus_of", "check_params"]
+
+
+def check_params(component, params):
+    """Validate a component's ``params`` before it builds its signature."""
+    if not isinstance(params, PcnnParams):
+        # The half-built component will never be elaborated; it must not warn about that.
+        component._MustUse__silence = True
+        raise TypeError(f"params must be a PcnnParams, not {params!r}")
+    return params
 
 
 def stimulus_of(depth, params):
@@ -57,9 +66,7 @@ class Neuron(wiring.Component):
     """
 
     def __init__(self, params: PcnnParams = DEFAULT):
-        if not isinstance(params, PcnnParams):
-            raise TypeError(f"params must be a PcnnParams, not {params!r}")
-        self._params = params
+        self._params = check_params(self, params)
         tb, lb = params.t_bits, params.seg_bits
         super().__init__({
             "s": In(8), "t": In(tb), "lab": In(lb), "t0": In(tb), "t1": In(tb),
@@ -203,9 +210,7 @@ class PcnnEngine(wiring.Component):
     """
 
     def __init__(self, params: PcnnParams = DEFAULT):
-        if not isinstance(params, PcnnParams):
-            raise TypeError(f"params must be a PcnnParams, not {params!r}")
-        self._params = params
+        self._params = check_params(self, params)
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(pcnn_out_layout(params))),

@@ -1,0 +1,87 @@
+"""Structured test frames: the edge cases every stage is crossed with."""
+
+import numpy as np
+
+from golden.params import DEFAULT
+
+__all__ = ["depth_of_stimulus", "spiral_path", "spiral_frame", "edge_frames", "random_frames"]
+
+
+def depth_of_stimulus(s, params=DEFAULT):
+    """A depth (mm) whose stimulus is ``s`` (1..255), the middle of its bucket."""
+    s = np.asarray(s, dtype=np.int64)
+    return (params.near_mm + (255 - s) * (1 << params.shift) + (1 << params.shift) // 2).astype(
+        np.uint16)
+
+
+def spiral_path(h, w):
+    """A square spiral corridor one pixel wide with one-pixel walls, from the top-left corner
+    inwards. Returns the path as a list of (y, x)."""
+    on = np.zeros((h, w), dtype=bool)
+    y, x, dy, dx = 0, 0, 0, 1
+    on[0, 0] = True
+    path = [(0, 0)]
+    turns = 0
+    while turns < 2:
+        y1, x1, y2, x2 = y + dy, x + dx, y + 2 * dy, x + 2 * dx
+        ok1 = 0 <= y1 < h and 0 <= x1 < w and not on[y1, x1]
+        ok2 = not (0 <= y2 < h and 0 <= x2 < w) or not on[y2, x2]
+        if ok1 and ok2:
+            y, x = y1, x1
+            on[y, x] = True
+            path.append((y, x))
+            turns = 0
+        else:
+            dy, dx = dx, -dy
+            turns += 1
+    return path
+
+
+def spiral_frame(h, w, params=DEFAULT, wall=0):
+    """A spiral whose inner end is nearer: it fires first and captures the whole corridor
+    through linking, one neighbour after another, so both firing times and labels have to travel
+    the full length of the spiral (many sweeps)."""
+    path = spiral_path(h, w)
+    th = params.theta0 - 5 * params.delta
+    seed_s, path_s = th, th - 2
+    d = np.full((h, w), wall, dtype=np.uint16)
+    for yx in path:
+        d[yx] = depth_of_stimulus(path_s, params)
+    d[path[-1]] = depth_of_stimulus(seed_s, params)
+    return d
+
+
+def edge_frames(h, w, params=DEFAULT):
+    """``{name: depth}``: the structured cases."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    one = np.zeros((h, w), dtype=np.uint16)
+    one[h // 2, w // 3] = 1500
+    checker = np.where((yy + xx) % 2 == 0, 1200, 3400).astype(np.uint16)
+    fine_checker = np.where((yy + xx) % 2 == 0, 2000, 2000 + 3 * (1 << params.shift)).astype(
+        np.uint16)
+    ramp = (900 + 45 * yy + 7 * xx).astype(np.uint16)
+    steps = np.where(xx < w // 2, 1000, 65535).astype(np.uint16)
+    return {
+        "all_invalid": np.zeros((h, w), dtype=np.uint16),
+        "flat": np.full((h, w), 2500, dtype=np.uint16),
+        "one_valid": one,
+        "checkerboard": checker,
+        "checkerboard_similar": fine_checker,
+        "floor_ramp": ramp,
+        "extreme_depths": steps,
+        "spiral": spiral_frame(h, w, params),
+    }
+
+
+def random_frames(rng, n, h, w, invalid=0.08):
+    """Blocky random scenes: rectangles at random depths, noise and holes."""
+    out = []
+    for _ in range(n):
+        d = np.full((h, w), int(rng.integers(2500, 5000)), dtype=np.int64)
+        for _ in range(int(rng.integers(1, 5))):
+            y0, x0 = rng.integers(0, h), rng.integers(0, w)
+            d[y0:y0 + rng.integers(1, h), x0:x0 + rng.integers(1, w)] = rng.integers(600, 4500)
+        d += rng.integers(0, 90, size=(h, w))
+        d[rng.random((h, w)) < invalid] = 0
+        out.append(d.astype(np.uint16))
+    return out
