@@ -245,19 +245,21 @@ class Camera:
         if not fly.any():
             return r, amp
         # The other surface is the neighbourhood extreme farther from this pixel's own range.
-        other = np.where(rmax - r > r - rmin, rmax, rmin)
+        r_f, lo, hi = r[fly], rmin[fly], rmax[fly]
+        other = np.where(hi - r_f > r_f - lo, hi, lo)
         amp_pad = np.pad(amp, 1, mode="edge")
-        amp_stack = np.stack([amp_pad[dy:dy + h, dx:dx + w] for dy in range(3)
+        amp_stack = np.stack([amp_pad[dy:dy + h, dx:dx + w][fly] for dy in range(3)
                               for dx in range(3)])
-        pick = np.argmin(np.abs(finite - other[None]), axis=0)
+        pick = np.argmin(np.abs(finite[:, fly] - other[None]), axis=0)
         amp_other = np.take_along_axis(amp_stack, pick[None], axis=0)[0]
         # The pixel centre lies on its own surface, so the other covers at most half of it.
-        frac = rng.uniform(0.0, 0.5, r.shape)
+        frac = rng.uniform(0.0, 0.5, r_f.shape)
         k = 2 * np.pi / s.ambiguity_m
-        ph = ((1 - frac) * amp * np.exp(1j * k * r) + frac * amp_other * np.exp(1j * k * other))
-        r_mix = np.mod(np.angle(ph), 2 * np.pi) / k
-        r_out = np.where(fly, r_mix, r)
-        a_out = np.where(fly, np.abs(ph), amp)
+        ph = ((1 - frac) * amp[fly] * np.exp(1j * k * r_f)
+              + frac * amp_other * np.exp(1j * k * other))
+        r_out, a_out = r.copy(), amp.copy()
+        r_out[fly] = np.mod(np.angle(ph), 2 * np.pi) / k
+        a_out[fly] = np.abs(ph)
         return r_out, a_out
 
 

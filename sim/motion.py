@@ -9,8 +9,10 @@ and motion-capture frames, so a label always means the same thing. See docs/came
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -473,28 +475,37 @@ def posture_labels(joints: np.ndarray, fps: float) -> np.ndarray:
     return labels
 
 
+@functools.lru_cache(maxsize=32)
+def _bvh_joints(path: str):
+    # Datasets draw many windows from the same few files; parse and solve each file once.
+    from .bvh import load_bvh
+
+    clip = load_bvh(path)
+    joints = clip.joints15()
+    joints.setflags(write=False)
+    return clip.name, joints, clip.frame_time, clip.standing_height()
+
+
 def bvh_motion(path, shape: BodyShape, n_frames: int, fps: float, rng: np.random.Generator,
                start: float | None = None) -> Motion:
     """``n_frames`` at ``fps`` from a BVH clip, scaled to the subject's height, starting at a
     random time (or ``start`` seconds), moved so the first frame's hips are above the origin."""
-    from .bvh import load_bvh
-
-    clip = load_bvh(path)
-    joints_all = clip.joints15()
+    name, joints_all, frame_time, stand_height = _bvh_joints(str(Path(path).resolve()))
+    n_src = joints_all.shape[0]
     window = (n_frames - 1) / fps
-    duration = (clip.n_frames - 1) * clip.frame_time
+    duration = (n_src - 1) * frame_time
     if window > duration:
-        raise ValueError(f"{clip.name}: clip has {duration:.2f} s, {window:.2f} s requested")
+        raise ValueError(f"{name}: clip has {duration:.2f} s, {window:.2f} s requested")
     if start is None:
         start = _u(rng, 0.0, duration - window) if duration > window else 0.0
     ctx = int(round(LABEL_CONTEXT_S * fps))
     t = np.clip(start + np.arange(-ctx, n_frames + ctx) / fps, 0.0, duration)
-    f = t / clip.frame_time
-    i0 = np.clip(np.floor(f).astype(int), 0, clip.n_frames - 1)
-    i1 = np.minimum(i0 + 1, clip.n_frames - 1)
+    f = t / frame_time
+    i0 = np.clip(np.floor(f).astype(int), 0, n_src - 1)
+    i1 = np.minimum(i0 + 1, n_src - 1)
     w = (f - i0)[:, None, None]
     joints = (1 - w) * joints_all[i0] + w * joints_all[i1]
-    ratio = shape.height_m / clip.standing_height()
+    ratio = shape.height_m / stand_height
     joints = joints * ratio
     # Mocap ankles float 10-15 cm above the capture floor; put the lowest ankle of the whole clip
     # at the body model's ankle height (jumps stay jumps).
@@ -509,7 +520,7 @@ def bvh_motion(path, shape: BodyShape, n_frames: int, fps: float, rng: np.random
     joints[:, :, :2] -= mid[:2]
     posture = posture_labels(joints, fps)[ctx:ctx + n_frames]
     return Motion(joints=joints[ctx:ctx + n_frames], fps=fps,
-                  source=f"bvh:{clip.name}@{start:.3f}s", posture=posture)
+                  source=f"bvh:{name}@{start:.3f}s", posture=posture)
 
 
 __all__ = ["JOINT_NAMES", "POSTURES", "PROCEDURAL", "Motion", "pose_from_params",

@@ -1,0 +1,201 @@
+// Verilator harness: streams a whole clip through a top with one input stream `i` and two
+// output streams `o` (per pixel) and `summary` (per frame), with seeded input gaps and output
+// stalls, and writes everything the outputs carried. One process call per clip, so Python never
+// touches a clock cycle.
+//
+//   harness IN OUT SUM --frames N [--in-gap P] [--out-stall P] [--sum-stall P] [--seed S]
+//           [--max-cycles C] [--trace FST --trace-from CYCLE --trace-to CYCLE]
+//
+// IN: little-endian uint32 payload words, one per beat. OUT: uint64 payload per result beat.
+// SUM: SUM_WORDS uint32 words per summary. Prints one line of JSON with the cycle counts.
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "Vtop.h"
+#include "verilated.h"
+
+// Verilator escapes the double underscore of Amaranth's flattened port names as ___05F.
+#define I_VALID i___05Fvalid
+#define I_READY i___05Fready
+#define I_PAYLOAD i___05Fpayload
+#define O_VALID o___05Fvalid
+#define O_READY o___05Fready
+#define O_PAYLOAD o___05Fpayload
+#define SUMMARY_VALID summary___05Fvalid
+#define SUMMARY_READY summary___05Fready
+#define SUMMARY_PAYLOAD summary___05Fpayload
+#if VM_TRACE_FST
+#include "verilated_fst_c.h"
+#endif
+
+namespace {
+
+// xorshift64*: a fixed, seeded pattern independent of the C++ library.
+struct Rng {
+    uint64_t s;
+    explicit Rng(uint64_t seed) : s(seed * 0x9E3779B97F4A7C15ull + 0x2545F4914F6CDD1Dull) {
+        if (s == 0) s = 1;
+    }
+    double next() {
+        s ^= s >> 12; s ^= s << 25; s ^= s >> 27;
+        return (double)((s * 0x2545F4914F6CDD1Dull) >> 11) / 9007199254740992.0;
+    }
+};
+
+template <typename T> void get_words(const T& v, uint32_t* out, int n) {
+    uint64_t x = (uint64_t)v;
+    for (int k = 0; k < n; k++) out[k] = k < 2 ? (uint32_t)(x >> (32 * k)) : 0;
+}
+template <std::size_t N> void get_words(const VlWide<N>& v, uint32_t* out, int n) {
+    for (int k = 0; k < n; k++) out[k] = k < (int)N ? v[k] : 0;
+}
+template <typename T> uint64_t as_u64(const T& v) { return (uint64_t)v; }
+template <std::size_t N> uint64_t as_u64(const VlWide<N>& v) {
+    return (uint64_t)v[0] | ((uint64_t)v[1] << 32);
+}
+
+[[noreturn]] void die(const std::string& msg) {
+    std::fprintf(stderr, "harness: %s\n", msg.c_str());
+    std::exit(2);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+    if (argc < 4) die("usage: harness IN OUT SUM --frames N [options]");
+    const char* in_path = argv[1];
+    const char* out_path = argv[2];
+    const char* sum_path = argv[3];
+    long frames = -1;
+    double in_gap = 0, out_stall = 0, sum_stall = 0;
+    uint64_t seed = 0;
+    uint64_t max_cycles = 1ull << 40;
+    const char* trace = nullptr;
+    uint64_t trace_from = 0, trace_to = ~0ull;
+    for (int k = 4; k < argc; k++) {
+        std::string a = argv[k];
+        auto val = [&]() -> const char* {
+            if (k + 1 >= argc) die("missing value for " + a);
+            return argv[++k];
+        };
+        if (a == "--frames") frames = std::atol(val());
+        else if (a == "--in-gap") in_gap = std::atof(val());
+        else if (a == "--out-stall") out_stall = std::atof(val());
+        else if (a == "--sum-stall") sum_stall = std::atof(val());
+        else if (a == "--seed") seed = std::strtoull(val(), nullptr, 10);
+        else if (a == "--max-cycles") max_cycles = std::strtoull(val(), nullptr, 10);
+        else if (a == "--trace") trace = val();
+        else if (a == "--trace-from") trace_from = std::strtoull(val(), nullptr, 10);
+        else if (a == "--trace-to") trace_to = std::strtoull(val(), nullptr, 10);
+        else die("unknown option " + a);
+    }
+    if (frames < 0) die("--frames is required");
+
+    std::vector<uint32_t> beats;
+    {
+        FILE* f = std::fopen(in_path, "rb");
+        if (!f) die(std::string("cannot read ") + in_path);
+        uint32_t w;
+        while (std::fread(&w, 4, 1, f) == 1) beats.push_back(w);
+        std::fclose(f);
+    }
+
+    auto ctx = std::make_unique<VerilatedContext>();
+    ctx->commandArgs(1, argv);
+    auto top = std::make_unique<Vtop>(ctx.get());
+#if VM_TRACE_FST
+    std::unique_ptr<VerilatedFstC> tfp;
+    if (trace) {
+        ctx->traceEverOn(true);
+        tfp = std::make_unique<VerilatedFstC>();
+        top->trace(tfp.get(), 99);
+        tfp->open(trace);
+    }
+#else
+    if (trace) die("this build has no tracing; rebuild with tracing enabled");
+#endif
+
+    Rng r_in(seed * 3 + 1), r_out(seed * 3 + 2), r_sum(seed * 3 + 3);
+    std::vector<uint64_t> outs;
+    outs.reserve(beats.size() + 1024);
+    std::vector<uint32_t> sums;
+    const int SW = SUM_WORDS;
+    uint32_t sw[SUM_WORDS > 0 ? SUM_WORDS : 1];
+
+    top->clk = 0;
+    top->rst = 1;
+    top->I_VALID = 0;
+    top->O_READY = 0;
+    top->SUMMARY_READY = 0;
+    top->eval();
+    for (int k = 0; k < 2; k++) {
+        top->clk = 1; top->eval();
+        top->clk = 0; top->eval();
+    }
+    top->rst = 0;
+
+    size_t pos = 0;
+    long got = 0;
+    uint64_t cycle = 0;
+    bool present = false;   // an input beat is being offered
+    while (got < frames && cycle < max_cycles) {
+        // Drive this cycle's inputs (offer a beat, or a gap), then sample on the rising edge.
+        if (!present && pos < beats.size() && !(in_gap > 0 && r_in.next() < in_gap)) {
+            present = true;
+        }
+        top->I_VALID = present ? 1 : 0;
+        if (present) top->I_PAYLOAD = beats[pos];
+        bool oready = !(out_stall > 0 && r_out.next() < out_stall);
+        bool sready = !(sum_stall > 0 && r_sum.next() < sum_stall);
+        top->O_READY = oready;
+        top->SUMMARY_READY = sready;
+        top->eval();
+        bool in_fire = present && top->I_READY;
+        bool o_fire = oready && top->O_VALID;
+        bool s_fire = sready && top->SUMMARY_VALID;
+        if (o_fire) outs.push_back(as_u64(top->O_PAYLOAD));
+        if (s_fire) {
+            get_words(top->SUMMARY_PAYLOAD, sw, SW);
+            sums.insert(sums.end(), sw, sw + SW);
+            got++;
+        }
+        top->clk = 1;
+        top->eval();
+#if VM_TRACE_FST
+        if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 1);
+#endif
+        top->clk = 0;
+        top->eval();
+#if VM_TRACE_FST
+        if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 2);
+#endif
+        if (in_fire) {
+            pos++;
+            present = false;
+        }
+        cycle++;
+    }
+#if VM_TRACE_FST
+    if (tfp) tfp->close();
+#endif
+    top->final();
+
+    FILE* fo = std::fopen(out_path, "wb");
+    if (!fo) die(std::string("cannot write ") + out_path);
+    std::fwrite(outs.data(), 8, outs.size(), fo);
+    std::fclose(fo);
+    FILE* fs = std::fopen(sum_path, "wb");
+    if (!fs) die(std::string("cannot write ") + sum_path);
+    std::fwrite(sums.data(), 4, sums.size(), fs);
+    std::fclose(fs);
+    std::printf("{\"cycles\": %llu, \"frames\": %ld, \"beats_in\": %zu, \"beats_out\": %zu, "
+                "\"timeout\": %s}\n",
+                (unsigned long long)cycle, got, pos, outs.size(),
+                got < frames ? "true" : "false");
+    return got < frames ? 3 : 0;
+}

@@ -1,0 +1,138 @@
+"""Fast co-simulation: a top's Verilog under Verilator with a C++ harness (``harness.cpp``) that
+takes a whole clip per call. Builds are cached per configuration under ``build/verilator``."""
+
+import json
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from golden.params import DEFAULT, PcnnParams
+
+from .layouts import depth_in_layout, field_offsets, pcnn_out_layout, pcnn_summary_layout
+from .toolchain import (BUILD, REPO, VERILATOR_ARGS, ToolError, config_hash, run_tool,
+                        verilator_bin_dir, verilator_env)
+
+__all__ = ["VerilatorSim", "pack", "unpack"]
+
+HARNESS = Path(__file__).resolve().parent / "harness.cpp"
+
+
+def pack(layout, **columns):
+    """Pack equal-length integer columns into uint64 words of a flat StructLayout."""
+    offs = field_offsets(layout)
+    unknown = set(columns) - set(offs)
+    if unknown:
+        raise ValueError(f"no field(s) {', '.join(sorted(unknown))} in the layout")
+    n = len(next(iter(columns.values())))
+    word = np.zeros(n, dtype=np.uint64)
+    for name, col in columns.items():
+        off, width = offs[name]
+        col = np.asarray(col, dtype=np.uint64)
+        word |= (col & np.uint64((1 << width) - 1)) << np.uint64(off)
+    return word
+
+
+def unpack(layout, words):
+    """Unpack payload words: uint64 (n,) or uint32 (n, k) little-endian word groups."""
+    offs = field_offsets(layout)
+    words = np.asarray(words)
+    out = {}
+    for name, (off, width) in offs.items():
+        if words.ndim == 1:
+            out[name] = ((words.astype(np.uint64) >> np.uint64(off))
+                         & np.uint64((1 << width) - 1)).astype(np.int64)
+        else:
+            col = np.zeros(words.shape[0], dtype=np.int64)
+            for b in range(width):
+                bit = off + b
+                col |= ((words[:, bit // 32].astype(np.int64) >> (bit % 32)) & 1) << b
+            out[name] = col
+    return out
+
+
+def _sources_hash(params, top, trace):
+    srcs = sorted(Path(REPO / "hw").glob("*.py")) + sorted(Path(REPO / "golden").glob("*.py"))
+    return config_hash(top, repr(sorted(params.to_dict().items())), str(trace), HARNESS,
+                       str(verilator_bin_dir()), *srcs)
+
+
+class VerilatorSim:
+    """A built Verilator model of ``top`` for ``params``.
+
+    ``run(depth, first, last, frames)`` streams beats through it and returns the result pixels
+    and summaries as NumPy arrays; see :meth:`run`.
+    """
+
+    def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, trace=False, log=print):
+        self.top = top
+        self.params = params
+        self.trace = trace
+        self._log = log
+        self.dir = BUILD / "verilator" / f"{top}-{_sources_hash(params, top, trace)}"
+        self.exe = self.dir / "obj" / "harness"
+        self.build_seconds = 0.0
+        if not self.exe.exists():
+            self._build()
+
+    def _build(self):
+        from .tops import verilog_of
+        t = time.time()
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if self._log:
+            self._log(f"building Verilator model of '{self.top}' in {self.dir} (once per "
+                      "configuration)")
+        v = self.dir / f"{self.top}.v"
+        v.write_text(verilog_of(self.top, self.params))
+        sum_words = (pcnn_summary_layout.size + 31) // 32
+        cmd = ["verilator", "--cc", "--exe", "--build", "-j", "2", "--prefix", "Vtop",
+               "--top-module", self.top, *VERILATOR_ARGS, "-O3",
+               "-CFLAGS", f"-O2 -DSUM_WORDS={sum_words}",
+               str(v), str(HARNESS), "-o", "harness", "--Mdir", str(self.dir / "obj")]
+        if self.trace:
+            cmd.insert(1, "--trace-fst")
+        run_tool(cmd, cwd=self.dir, env=verilator_env(), log=self.dir / "build.log",
+                 what="verilator build")
+        self.build_seconds = time.time() - t
+
+    def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,
+            seed=0, max_cycles=None, trace_file=None):
+        """Stream beats (1-D arrays) until ``frames`` summaries came out.
+
+        Returns ``(out, summaries, info)``: ``out`` a dict of result-pixel columns (the fields
+        of the output layout), ``summaries`` a dict of summary columns, ``info`` the cycle count
+        and wall time. Raises :class:`TimeoutError` when ``max_cycles`` runs out first.
+        """
+        p = self.params
+        if max_cycles is None:
+            max_cycles = (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
+        words = pack(depth_in_layout, depth=depth, first=first, last=last).astype(np.uint32)
+        with tempfile.TemporaryDirectory(prefix="pcnnpose-") as tmp:
+            tmp = Path(tmp)
+            words.tofile(tmp / "in.bin")
+            cmd = [str(self.exe), str(tmp / "in.bin"), str(tmp / "out.bin"), str(tmp / "sum.bin"),
+                   "--frames", str(frames), "--in-gap", str(in_gap), "--out-stall",
+                   str(out_stall), "--sum-stall", str(sum_stall), "--seed", str(seed),
+                   "--max-cycles", str(max_cycles)]
+            if trace_file is not None:
+                if not self.trace:
+                    raise ToolError("this model was built without tracing (trace=True)")
+                cmd += ["--trace", str(trace_file)]
+            t = time.time()
+            proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            wall = time.time() - t
+            if proc.returncode not in (0, 3):
+                raise ToolError(f"harness failed ({proc.returncode}): {proc.stderr.strip()}")
+            info = json.loads(proc.stdout.strip().splitlines()[-1])
+            info["seconds"] = wall
+            if info["timeout"]:
+                raise TimeoutError(f"only {info['frames']} of {frames} frames came out in "
+                                   f"{info['cycles']} cycles")
+            outw = np.fromfile(tmp / "out.bin", dtype=np.uint64)
+            sumw = np.fromfile(tmp / "sum.bin", dtype=np.uint32)
+        sum_words = (pcnn_summary_layout.size + 31) // 32
+        out = unpack(pcnn_out_layout(p), outw)
+        sums = unpack(pcnn_summary_layout, sumw.reshape(-1, sum_words))
+        return out, sums, info

@@ -1,0 +1,218 @@
+"""``pcnnpose``: the one command-line entry point (DESIGN.md 7).
+
+Exit status: 0 success, 1 a failed check (a mismatch), 2 bad usage or bad input (one line on
+stderr).
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+class UsageError(ValueError):
+    """Bad arguments or input: reported in one line, exit 2."""
+
+
+def _params(args):
+    from golden.params import DEFAULT
+    kw = {}
+    if getattr(args, "width", None) is not None:
+        kw["width"] = args.width
+    if getattr(args, "height", None) is not None:
+        kw["height"] = args.height
+    return DEFAULT.replace(**kw) if kw else DEFAULT
+
+
+def _write_json(path, obj):
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+def _load_frames(args, params):
+    """The frames to simulate: a clip file or folder, or the built-in stand-in scene."""
+    import numpy as np
+    if args.clip is None:
+        from .standin import standin_clip
+        frames = standin_clip(args.frames, params.width, params.height, seed=args.seed)
+        return frames, f"built-in stand-in scene (seed {args.seed})"
+    try:
+        from .dataset import load_clip
+    except ImportError as e:
+        raise UsageError(f"cannot read clips: {e}") from None
+    clip = load_clip(args.clip)
+    depth = np.asarray(clip["depth"])
+    if depth.ndim != 3:
+        raise UsageError(f"{args.clip}: depth must be (frames, height, width), not {depth.shape}")
+    if depth.shape[1:] != (params.height, params.width):
+        raise UsageError(f"{args.clip}: frames are {depth.shape[2]}x{depth.shape[1]}, the "
+                         f"hardware is configured for {params.width}x{params.height} "
+                         "(use --width/--height)")
+    return depth[:args.frames], str(args.clip)
+
+
+def cmd_sim(args):
+    from golden.pcnn import FrameError
+
+    from .host import Host
+    params = _params(args)
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    unknown = [s for s in stages if s != "pcnn"]
+    if unknown:
+        raise UsageError(f"stage(s) not built yet: {', '.join(unknown)} (available: pcnn)")
+    if args.frames < 1:
+        raise UsageError("--frames must be >= 1")
+    frames, source = _load_frames(args, params)
+    print(f"frames: {len(frames)} from {source}")
+    try:
+        host = Host(args.simulator, params, trace=args.waves is not None)
+        rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
+                       waves=args.waves)
+    except FrameError as e:
+        raise UsageError(str(e)) from None
+    print(rep.text())
+    if args.waves:
+        print(f"waves: {args.waves}")
+    _write_json(args.json, rep.to_json())
+    if args.images:
+        from .images import depth_rgb, labels_rgb, save_row
+        out = Path(args.images)
+        for f in rep.frames:
+            save_row([depth_rgb(frames[f.index]),
+                      labels_rgb(f.hw["seg"], background=params.no_segment)],
+                     out / f"frame{f.index:03d}_pcnn.png")
+        print(f"images: {out}/frameNNN_pcnn.png (depth | segments)")
+    return 0 if rep.mismatches == 0 else 1
+
+
+def cmd_verilog(args):
+    from hw.tops import TOPS, verilog_of
+    params = _params(args)
+    names = list(TOPS) if args.top == "all" else [args.top]
+    for name in names:
+        if name not in TOPS:
+            raise UsageError(f"unknown top {name!r}; choose from all, {', '.join(TOPS)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        path = out / f"{name}.v"
+        path.write_text(verilog_of(name, params))
+        print(f"wrote {path} ({TOPS[name][1]}, {params.width}x{params.height})")
+    return 0
+
+
+def cmd_synth(args):
+    from hw.synth import DEVICES, synthesize
+    from hw.tops import TOPS
+    if args.top not in TOPS:
+        raise UsageError(f"unknown top {args.top!r}; choose from {', '.join(TOPS)}")
+    if args.device not in DEVICES:
+        raise UsageError(f"unknown device {args.device!r}; choose from {', '.join(DEVICES)}")
+    r = synthesize(args.top, _params(args), args.device, freq_mhz=args.freq)
+    print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
+          f"{r['brams']} BRAMs ({r['brams_pct']}%), {r['dsps']} DSPs, "
+          f"Fmax {r['fmax_mhz']} MHz")
+    print(f"yosys {r['yosys_seconds']} s, nextpnr {r['nextpnr_seconds']} s; reports in "
+          f"{r['report_dir']}")
+    _write_json(args.json, r)
+    return 0
+
+
+def cmd_bench(args):
+    from .bench import run_bench
+    res = run_bench(frames=args.frames, log=print)
+    _write_json(args.json, res)
+    return 0
+
+
+def _geometry(p):
+    p.add_argument("--width", type=int, default=None, help="frame width (default 176)")
+    p.add_argument("--height", type=int, default=None, help="frame height (default 144)")
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(
+        prog="pcnnpose",
+        description="PCNN depth-camera posture accelerator: simulate, build, render, bench.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("sim", help="stream frames through the hardware and compare with golden")
+    p.add_argument("--clip", default=None, help="clip (.npz or PNG folder); default: built-in "
+                   "stand-in scene")
+    p.add_argument("--frames", type=int, default=4, help="frames to simulate (default 4)")
+    p.add_argument("--stages", default="pcnn", help="comma-separated stages (default pcnn)")
+    p.add_argument("--simulator", choices=["verilator", "amaranth"], default="verilator")
+    _geometry(p)
+    p.add_argument("--json", default=None, help="write the figures as JSON")
+    p.add_argument("--images", default=None, help="write PNGs of depth and segments here")
+    p.add_argument("--waves", default=None, help="dump a waveform (FST for verilator, VCD for "
+                   "amaranth)")
+    p.add_argument("--in-gap", type=float, default=0.0, help="probability of an input gap "
+                   "per cycle (default 0)")
+    p.add_argument("--out-stall", type=float, default=0.0, help="probability of output "
+                   "backpressure per cycle (default 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("verilog", help="write Verilog of a top-level design")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--top", default="all", help="top name or 'all' (default)")
+    _geometry(p)
+    p.set_defaults(func=cmd_verilog)
+
+    p = sub.add_parser("synth", help="synthesise and place a top for an ECP5 (YoWASP)")
+    p.add_argument("--top", default="pcnn")
+    p.add_argument("--device", default="LFE5U-85F")
+    p.add_argument("--freq", type=float, default=100, help="target clock, MHz (default 100)")
+    _geometry(p)
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("bench", help="measure golden, co-simulation and renderer speed")
+    p.add_argument("--frames", type=int, default=8, help="frames per measurement (default 8)")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_bench)
+
+    try:
+        from . import render_cmd
+    except ImportError:
+        render_cmd = None
+    if render_cmd is not None:
+        p = sub.add_parser("render", help="render synthetic SR4000 clips with ground truth")
+        render_cmd.add_render_arguments(p)
+        p.set_defaults(func=render_cmd.render)
+        p = sub.add_parser("view", help="draw one frame of a clip: depth, mask, parts, joints")
+        render_cmd.add_view_arguments(p)
+        p.set_defaults(func=render_cmd.view)
+    return ap
+
+
+def main(argv=None):
+    from golden.pcnn import FrameError
+    from hw.toolchain import ToolError
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except (UsageError, FrameError, ValueError, OSError) as e:
+        print(f"pcnnpose {args.command}: {e}", file=sys.stderr)
+        return 2
+    except ToolError as e:
+        print(f"pcnnpose {args.command}: {e}", file=sys.stderr)
+        return 2
+    except TimeoutError as e:
+        print(f"pcnnpose {args.command}: hardware did not finish: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"pcnnpose {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

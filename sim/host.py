@@ -1,0 +1,203 @@
+"""The host driver: streams frames through a simulator of the generated hardware, runs the golden
+model on the same frames, and diffs every output.
+
+Example::
+
+    from sim.host import Host
+    from sim.standin import standin_clip
+
+    host = Host(simulator="verilator")          # builds the model once per configuration
+    report = host.run(standin_clip(frames=4))
+    print(report.text())                        # mismatches, cycles, sweeps, speed
+    assert report.mismatches == 0
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from golden import pcnn
+from golden.params import DEFAULT, PcnnParams
+
+__all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "SIMULATORS"]
+
+SIMULATORS = ("verilator", "amaranth")
+STAGES = ("pcnn",)
+
+
+def beats_of(frames):
+    """Well-formed beats (depth, first, last) for a (T, H, W) array or a list of frames."""
+    frames = [np.asarray(f) for f in frames]
+    depth = np.concatenate([f.ravel() for f in frames]).astype(np.uint16)
+    first = np.zeros(depth.size, dtype=bool)
+    last = np.zeros(depth.size, dtype=bool)
+    pos = 0
+    for f in frames:
+        first[pos] = True
+        pos += f.size
+        last[pos - 1] = True
+    return depth, first, last
+
+
+def split_results(out, sums, params):
+    """Cut the result stream into frames: a list of dicts with ``t``, ``seg`` (H, W) and the
+    summary fields. Framing errors of the output stream (markers in the wrong place, a missing
+    pixel) raise ``AssertionError``: they are hardware bugs, not data."""
+    p = params
+    n = len(sums["sweeps"])
+    if len(out["t"]) != n * p.pixels:
+        raise AssertionError(f"{len(out['t'])} result pixels for {n} frames of {p.pixels}")
+    frames = []
+    for k in range(n):
+        sl = slice(k * p.pixels, (k + 1) * p.pixels)
+        first, last = out["first"][sl], out["last"][sl]
+        if first[0] != 1 or first.sum() != 1 or last[-1] != 1 or last.sum() != 1:
+            raise AssertionError(f"frame {k}: first/last markers misplaced in the result stream")
+        fr = {name: int(col[k]) for name, col in sums.items()}
+        fr["t"] = out["t"][sl].reshape(p.height, p.width)
+        fr["seg"] = out["seg"][sl].reshape(p.height, p.width)
+        frames.append(fr)
+    return frames
+
+
+@dataclass
+class FrameReport:
+    index: int
+    mismatches: dict            # stage -> differing values
+    cycles: dict                # stage -> busy cycles, "total"
+    sweeps: int
+    converged: bool
+    stalls: int
+    hw: dict = field(repr=False)
+    ref: object = field(repr=False)
+
+
+@dataclass
+class Report:
+    simulator: str
+    params: PcnnParams
+    frames: list
+    sim_seconds: float
+    golden_seconds: float
+    build_seconds: float
+    sim_cycles: int
+
+    @property
+    def mismatches_by_stage(self):
+        return {s: sum(f.mismatches[s] for f in self.frames) for s in STAGES}
+
+    @property
+    def mismatches(self):
+        return sum(self.mismatches_by_stage.values())
+
+    @property
+    def cycles_per_frame(self):
+        keys = list(self.frames[0].cycles) if self.frames else ["total"]
+        return {k: max(f.cycles[k] for f in self.frames) for k in keys}
+
+    def to_json(self):
+        n = len(self.frames)
+        return {
+            "frames": n,
+            "mismatches": self.mismatches,
+            "mismatches_by_stage": self.mismatches_by_stage,
+            "cycles_per_frame": self.cycles_per_frame,
+            "cycles_per_pixel": {k: round(v / self.params.pixels, 3)
+                                 for k, v in self.cycles_per_frame.items()},
+            "sweeps": [f.sweeps for f in self.frames],
+            "converged": [f.converged for f in self.frames],
+            "simulator": self.simulator,
+            "sim_seconds": round(self.sim_seconds, 3),
+            "sim_frames_per_s": round(n / self.sim_seconds, 3) if self.sim_seconds else None,
+            "sim_cycles_per_s": round(self.sim_cycles / self.sim_seconds) if self.sim_seconds
+            else None,
+            "golden_seconds": round(self.golden_seconds, 3),
+            "build_seconds": round(self.build_seconds, 1),
+            "width": self.params.width,
+            "height": self.params.height,
+        }
+
+    def text(self):
+        j = self.to_json()
+        p = self.params
+        lines = [
+            f"pcnnpose sim: {j['frames']} frame(s) of {p.width}x{p.height} through "
+            f"{self.simulator}, compared with the golden model",
+            "",
+            f"{'frame':>5}  {'sweeps':>6}  {'conv':>4}  {'cycles':>8}  {'cyc/px':>6}  "
+            f"{'stalls':>6}  mismatches",
+        ]
+        for f in self.frames:
+            mm = ", ".join(f"{s}={v}" for s, v in f.mismatches.items())
+            lines.append(f"{f.index:>5}  {f.sweeps:>6}  {'yes' if f.converged else 'NO':>4}  "
+                         f"{f.cycles['total']:>8}  {f.cycles['total'] / p.pixels:>6.2f}  "
+                         f"{f.stalls:>6}  {mm}")
+        lines += [
+            "",
+            f"mismatches: {j['mismatches']} ({', '.join(f'{k} {v}' for k, v in j['mismatches_by_stage'].items())})",
+            f"cycles per frame (max): {j['cycles_per_frame']['total']} = "
+            f"{j['cycles_per_pixel']['total']} cycles/pixel",
+            f"simulation: {j['sim_seconds']} s for {j['frames']} frame(s) = "
+            f"{j['sim_frames_per_s']} frames/s ({j['sim_cycles_per_s']} cycles/s); "
+            f"golden {j['golden_seconds']} s",
+        ]
+        lines.append("RESULT: " + ("bit-exact" if j["mismatches"] == 0 else "MISMATCH"))
+        return "\n".join(lines)
+
+
+class Host:
+    """Streams frames through one simulator backend and checks them against golden.
+
+    Parameters
+    ----------
+    simulator : "verilator" | "amaranth"
+    params : PcnnParams
+    log : callable for progress lines, or None
+    trace : build the Verilator model with FST tracing (for ``waves``)
+    """
+
+    def __init__(self, simulator="verilator", params: PcnnParams = DEFAULT, *, log=print,
+                 trace=False):
+        if simulator not in SIMULATORS:
+            raise ValueError(f"unknown simulator {simulator!r}; choose from "
+                             f"{', '.join(SIMULATORS)}")
+        self.simulator = simulator
+        self.params = params
+        if simulator == "verilator":
+            from hw.vsim import VerilatorSim
+            self.backend = VerilatorSim("pcnn", params, trace=trace, log=log)
+        else:
+            from .pysim import AmaranthSim
+            self.backend = AmaranthSim("pcnn", params)
+
+    def run(self, frames, *, in_gap=0.0, out_stall=0.0, seed=0, waves=None):
+        frames = [pcnn.check_depth(np.asarray(f), self.params) for f in frames]
+        if not frames:
+            raise ValueError("no frames to simulate")
+        p = self.params
+        depth, first, last = beats_of(frames)
+        kw = {}
+        if waves is not None:
+            kw = {"trace_file": waves} if self.simulator == "verilator" else {"vcd_file": waves}
+        out, sums, info = self.backend.run(depth, first, last, len(frames), in_gap=in_gap,
+                                           out_stall=out_stall, seed=seed, **kw)
+        hw = split_results(out, sums, p)
+        t = time.time()
+        refs = [pcnn.ref_pcnn(f, p) for f in frames]
+        golden_seconds = time.time() - t
+        reports = []
+        for k, (h, r) in enumerate(zip(hw, refs)):
+            mm = int((h["t"] != r.t).sum() + (h["seg"] != r.seg).sum())
+            mm += int(h["sweeps"] != r.sweeps) + int(h["converged"] != int(r.converged))
+            mm += int(h["cycles"] - h["stalls"] != r.cycles)
+            mm += int(h["short"] != 0) + int(h["long"] != 0) + int(h["dropped"] != 0)
+            busy = h["cycles"] - h["stalls"]
+            reports.append(FrameReport(index=k, mismatches={"pcnn": mm},
+                                       cycles={"pcnn": busy, "total": busy},
+                                       sweeps=h["sweeps"], converged=bool(h["converged"]),
+                                       stalls=h["stalls"], hw=h, ref=r))
+        return Report(simulator=self.simulator, params=p, frames=reports,
+                      sim_seconds=info["seconds"], golden_seconds=golden_seconds,
+                      build_seconds=getattr(self.backend, "build_seconds", 0.0),
+                      sim_cycles=info["cycles"])

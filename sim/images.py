@@ -1,0 +1,47 @@
+"""Pictures of frames and results (PNG), for ``sim --images`` and the docs."""
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+__all__ = ["depth_rgb", "labels_rgb", "save_row"]
+
+
+def depth_rgb(depth, near=500, far=5000):
+    """uint16 mm -> RGB: near is warm and bright, far is dark blue, invalid is black."""
+    d = np.asarray(depth, dtype=np.float64)
+    x = np.clip((far - d) / (far - near), 0, 1)
+    rgb = np.stack([np.clip(1.5 * x - 0.2, 0, 1), np.clip(1.6 * x * (1 - x) * 2, 0, 1),
+                    np.clip(1.0 - 1.3 * x, 0, 1) * 0.8 + 0.1], axis=-1)
+    rgb[d == 0] = 0
+    return (rgb * 255).astype(np.uint8)
+
+
+def labels_rgb(labels, background=None):
+    """Integer labels -> RGB with a stable pseudo-random colour per label; ``background``
+    (a label value) is drawn black."""
+    lab = np.asarray(labels, dtype=np.int64)
+    h = (lab * 2654435761) & 0xFFFFFF
+    rgb = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], axis=-1).astype(np.float64)
+    rgb = (64 + rgb * 0.75).astype(np.uint8)
+    if background is not None:
+        rgb[lab == background] = 0
+    return rgb
+
+
+def save_row(images, path, scale=2, gap=4):
+    """Save RGB images (same height) side by side, each scaled by ``scale``."""
+    imgs = [np.asarray(i, dtype=np.uint8) for i in images]
+    h = max(i.shape[0] for i in imgs)
+    w = sum(i.shape[1] for i in imgs) + gap * (len(imgs) - 1)
+    canvas = np.full((h, w, 3), 255, dtype=np.uint8)
+    x = 0
+    for i in imgs:
+        canvas[:i.shape[0], x:x + i.shape[1]] = i
+        x += i.shape[1] + gap
+    img = Image.fromarray(canvas)
+    if scale != 1:
+        img = img.resize((w * scale, h * scale), Image.NEAREST)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
