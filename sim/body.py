@@ -174,6 +174,12 @@ def body_primitives(joints: np.ndarray, shape: BodyShape, obj: int = 1) -> list[
     return prims
 
 
-def body_half_depth(shape: BodyShape) -> float:
-    """Largest distance from a joint to the body surface in front of it (visibility margin)."""
-    return 0.115 * shape.scale * shape.girth
+def joint_radii(shape: BodyShape) -> np.ndarray:
+    """Per joint (15,), the largest distance from the joint to the surface of the flesh around it
+    in ``body_primitives``: a joint is visible when the first surface on its pixel's ray is no
+    nearer than this in front of it."""
+    s, g, lt = shape.scale, shape.girth, shape.limb
+    r = {"head": 0.105 * s, "neck": 0.05 * s * np.sqrt(g), "torso": 0.11 * s * g,
+         "shoulder": 0.05 * s * g, "elbow": 0.045 * s * lt, "hand": 0.037 * s * lt,
+         "hip": 0.11 * s * g, "knee": 0.07 * s * lt * np.sqrt(g), "foot": 0.05 * s * lt}
+    return np.array([r[name.split("_")[-1]] for name in JOINT_NAMES])
