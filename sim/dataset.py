@@ -185,8 +185,9 @@ def demo_specs(seed: int, mocap_dir: Path | None, frames: int | None) -> list[Cl
     n = frames or 20
     rng = np.random.default_rng([seed, 1])
     files = bvh_files(mocap_dir) if mocap_dir is not None else []
-    specs = [ClipSpec(motion="walk", frames=n, seed=seed * 1000 + 1, clutter=7,
-                      moved_furniture=True, facing="turned", split="train")]
+    specs = [ClipSpec(motion="walk", frames=n, seed=seed * 1000 + 1, clutter=9,
+                      moved_furniture=True, facing="turned", split="train",
+                      extra={"depth_m": 3.0})]
     mocap_pick = [f for f in ("002_06.bvh", "002_01.bvh") if f in files] or files
     if mocap_pick:
         specs.append(ClipSpec(motion="bvh", bvh=mocap_pick[0], frames=n,

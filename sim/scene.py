@@ -167,6 +167,7 @@ class ClipSpec:
     facing: str = "any"  # "camera", "turned" or "any"
     split: str = "train"
     fps: float = 30.0
+    # Optional: "depth_m" target distance of the person, "bvh_start" seconds into the BVH clip.
     extra: dict = field(default_factory=dict)
 
 
@@ -185,14 +186,14 @@ class Scene:
     posture: np.ndarray
 
 
-def _place_person(motion: Motion, camera: Camera, rng, facing: str):
+def _place_person(motion: Motion, camera: Camera, rng, facing: str, target: float | None):
     """Yaw and offset putting the hips 1.5-4.5 m in front of the camera and, as far as the
     motion allows, every joint inside the image."""
     tan_h = math.tan(math.radians(SR4000_HFOV_DEG / 2))
     intr = camera.intrinsics
     margin = 4.0
     best = None
-    target = rng.uniform(1.5, 4.5)
+    target = rng.uniform(1.5, 4.5) if target is None else target
     for _ in range(300):
         if facing == "camera":
             yaw = 180.0 + rng.uniform(-20, 20)
@@ -238,16 +239,19 @@ def build_scene(spec: ClipSpec, mocap_dir: Path | None, n_frames: int) -> Scene:
                             start=spec.extra.get("bvh_start"))
     else:
         motion = procedural_motion(spec.motion, shape, n_frames, spec.fps, motion_rng)
-    yaw, px, py = _place_person(motion, camera, rng, spec.facing)
+    yaw, px, py = _place_person(motion, camera, rng, spec.facing, spec.extra.get("depth_m"))
     c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
     rot3 = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     joints = motion.joints @ rot3.T + np.array([px, py, 0.0])
-    room = Room(half_width=float(rng.uniform(2.2, 3.5)), back=float(rng.uniform(py + 1.0,
-                max(py + 1.2, 6.5))), behind=0.4, ceiling=float(rng.uniform(2.5, 3.0)),
+    # Living rooms and wards: the back wall 0.8-2.5 m behind the person, so it is usually within
+    # the 5 m range and sometimes beyond it (then invalid, as on the real camera's far wall).
+    room = Room(half_width=float(rng.uniform(1.8, 3.2)),
+                back=float(min(py + rng.uniform(0.8, 2.5), 6.5)), behind=0.4,
+                ceiling=float(rng.uniform(2.5, 3.0)),
                 albedo_floor=float(rng.uniform(0.2, 0.6)),
                 albedo_walls=float(rng.uniform(0.5, 0.9)))
     person_xy = 0.5 * (joints[:, 9, :2] + joints[:, 10, :2])
-    reach = shape.height_m * 0.6
+    reach = shape.height_m * 0.45
     keep_lo = person_xy.min(axis=0) - reach
     keep_hi = person_xy.max(axis=0) + reach
     keep_out = np.array([[keep_lo[0], keep_lo[1]], [keep_hi[0], keep_lo[1]],
