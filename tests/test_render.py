@@ -105,17 +105,21 @@ def test_clips_are_deterministic_by_seed():
 
 
 def test_moved_furniture_and_second_mover_move():
-    spec = ClipSpec(motion="stand", frames=24, seed=5, clutter=6, moved_furniture=True,
-                    second_mover=True)
-    data = render_clip(spec, None)
-    scene = data["scene"]
-    moving = scene.pieces[scene.moving_piece].obj
+    # Placement is random; take the first seed that puts both movers in view.
+    for seed in range(10):
+        spec = ClipSpec(motion="stand", frames=24, seed=seed, clutter=6, moved_furniture=True,
+                        second_mover=True)
+        data = render_clip(spec, None)
+        scene, obj = data["scene"], data["objects"]
+        moving = scene.pieces[scene.moving_piece].obj
+        mover = scene.mover[0][0].obj
+        if (obj == moving).any() and (obj == mover).any():
+            break
+    else:
+        pytest.fail("no seed shows both the moved furniture and the second mover")
+    assert mover not in (p.obj for p in scene.pieces)
     assert not np.allclose(scene.move_path[0], scene.move_path[-1])
-    obj = data["objects"]
-    mover_obj = scene.mover[0][0].obj
-    assert mover_obj not in (p.obj for p in scene.pieces)
-    for o in (moving, mover_obj):
-        assert (obj == o).any()
+    for o in (moving, mover):
         assert not np.array_equal(obj[0] == o, obj[-1] == o)
 
 
