@@ -22,7 +22,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .params import DEFAULT, PcnnParams
+from .params import DEFAULT
 
 __all__ = [
     "FrameError", "check_depth", "stimulus", "first_times", "literal", "relax", "segments",

@@ -17,8 +17,13 @@ from amaranth.lib.wiring import In, Out
 from golden.params import DEFAULT, PcnnParams
 from golden.pcnn import first_times
 
-from .layouts import (depth_in_layout, pcnn_out_layout, pcnn_summary_layout,
-                      pcnn_word_layout, ramp_layout)
+from .layouts import (
+    depth_in_layout,
+    pcnn_out_layout,
+    pcnn_summary_layout,
+    pcnn_word_layout,
+    ramp_layout,
+)
 
 __all__ = ["Neuron", "DelayLine", "PcnnEngine", "stimulus_of", "check_params"]
 

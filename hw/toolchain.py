@@ -14,12 +14,15 @@ Builds are cached under ``build/`` by a hash of everything that goes into them.
 
 import hashlib
 import os
+import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 __all__ = ["ToolError", "REPO", "BUILD", "verilator_bin_dir", "verilator_env",
-           "VERILATOR_ARGS", "have_icarus", "config_hash", "run_tool"]
+           "VERILATOR_ARGS", "have_icarus", "config_hash", "tool_path", "run_tool",
+           "using_env", "for_icarus"]
 
 REPO = Path(__file__).resolve().parent.parent
 BUILD = Path(os.environ.get("PCNNPOSE_BUILD", REPO / "build"))
@@ -70,9 +73,25 @@ def config_hash(*parts):
     return h.hexdigest()[:16]
 
 
+def tool_path(name):
+    """A console script of this environment (next to the running Python), else from PATH."""
+    here = Path(sys.executable).parent / name
+    if here.exists():
+        return str(here)
+    found = shutil.which(name)
+    if found is None:
+        raise ToolError(f"{name} not found (it comes with the project's pip dependencies; "
+                        "run `make venv`)")
+    return found
+
+
 def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):
-    """Run a build tool; on failure raise :class:`ToolError` with the tail of its output."""
+    """Run a build tool; on failure raise :class:`ToolError` with the tail of its output.
+    ``cmd[0]`` names a console script, found with :func:`tool_path` unless it is ``verilator``
+    (whose folder :func:`verilator_env` puts on ``PATH``)."""
     what = what or Path(cmd[0]).name
+    if cmd[0] != "verilator" and "/" not in cmd[0]:
+        cmd = [tool_path(cmd[0]), *cmd[1:]]
     try:
         proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
@@ -85,3 +104,35 @@ def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):
         where = f" (full log: {log})" if log is not None else ""
         raise ToolError(f"{what} failed with exit {proc.returncode}{where}:\n{tail}")
     return proc.stdout
+
+
+class using_env:
+    """Context manager: run with ``os.environ`` replaced by ``env`` (cocotb's runner reads the
+    process environment to find and build with the simulator)."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def __enter__(self):
+        self._saved = dict(os.environ)
+        os.environ.clear()
+        os.environ.update(self._env)
+        return self
+
+    def __exit__(self, *exc):
+        os.environ.clear()
+        os.environ.update(self._saved)
+        return False
+
+
+def for_icarus(verilog):
+    """Amaranth's Verilog made safe for Icarus at time zero.
+
+    Yosys writes combinational processes as ``always @*`` blocks that also read a dummy register
+    (``$auto$verilog_backend...dump_module$N``), meant to change at time zero and run every block
+    once. Its declaration initialiser is no event for Icarus, so a block whose real inputs never
+    change afterwards (the state decode of an FSM sitting in its first state) stays X. Changing
+    the dummy 1 time unit in does run them. Upstream: amaranth-lang/amaranth#1629.
+    """
+    return re.sub(r"(reg (\\\$auto\$verilog_backend\.cc:\d+:dump_module\$\d+ ) = 0;)",
+                  r"\1\n  initial #1 \2= 1;", verilog)

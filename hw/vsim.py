@@ -12,8 +12,16 @@ import numpy as np
 from golden.params import DEFAULT, PcnnParams
 
 from .layouts import depth_in_layout, field_offsets, pcnn_out_layout, pcnn_summary_layout
-from .toolchain import (BUILD, REPO, VERILATOR_ARGS, ToolError, config_hash, run_tool,
-                        verilator_bin_dir, verilator_env)
+from .toolchain import (
+    BUILD,
+    REPO,
+    VERILATOR_ARGS,
+    ToolError,
+    config_hash,
+    run_tool,
+    verilator_bin_dir,
+    verilator_env,
+)
 
 __all__ = ["VerilatorSim", "pack", "unpack"]
 
@@ -121,7 +129,7 @@ class VerilatorSim:
                     raise ToolError("this model was built without tracing (trace=True)")
                 cmd += ["--trace", str(trace_file)]
             t = time.time()
-            proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            proc = subprocess.run(cmd, capture_output=True, text=True)
             wall = time.time() - t
             if proc.returncode not in (0, 3):
                 raise ToolError(f"harness failed ({proc.returncode}): {proc.stderr.strip()}")

@@ -135,7 +135,8 @@ class Report:
                          f"{f.stalls:>6}  {mm}")
         lines += [
             "",
-            f"mismatches: {j['mismatches']} ({', '.join(f'{k} {v}' for k, v in j['mismatches_by_stage'].items())})",
+            f"mismatches: {j['mismatches']} ("
+            + ", ".join(f"{k} {v}" for k, v in j["mismatches_by_stage"].items()) + ")",
             f"cycles per frame (max): {j['cycles_per_frame']['total']} = "
             f"{j['cycles_per_pixel']['total']} cycles/pixel",
             f"simulation: {j['sim_seconds']} s for {j['frames']} frame(s) = "

@@ -74,14 +74,21 @@ def edge_frames(h, w, params=DEFAULT):
 
 
 def random_frames(rng, n, h, w, invalid=0.08):
-    """Blocky random scenes: rectangles at random depths, noise and holes."""
+    """Random scenes: tilted planes (so that linking has gradients to capture along), one
+    behind the other, with noise and holes."""
     out = []
+    yy, xx = np.mgrid[0:h, 0:w]
     for _ in range(n):
         d = np.full((h, w), int(rng.integers(2500, 5000)), dtype=np.int64)
         for _ in range(int(rng.integers(1, 5))):
             y0, x0 = rng.integers(0, h), rng.integers(0, w)
-            d[y0:y0 + rng.integers(1, h), x0:x0 + rng.integers(1, w)] = rng.integers(600, 4500)
+            ys = slice(y0, y0 + rng.integers(1, h))
+            xs = slice(x0, x0 + rng.integers(1, w))
+            gy, gx = rng.integers(-60, 61, size=2)
+            d[ys, xs] = (rng.integers(600, 4500) + gy * (yy[ys, xs] - y0)
+                         + gx * (xx[ys, xs] - x0))
         d += rng.integers(0, 90, size=(h, w))
+        d = np.clip(d, 1, 65535)
         d[rng.random((h, w)) < invalid] = 0
         out.append(d.astype(np.uint16))
     return out

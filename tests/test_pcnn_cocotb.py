@@ -1,0 +1,58 @@
+"""cocotb on the generated Verilog of the PCNN engine: Verilator always, Icarus when installed."""
+
+import os
+
+import pytest
+from cocotb_tools.runner import get_runner
+
+from golden.params import DEFAULT
+from hw.toolchain import (
+    BUILD,
+    REPO,
+    VERILATOR_ARGS,
+    config_hash,
+    for_icarus,
+    have_icarus,
+    using_env,
+    verilator_env,
+)
+from hw.tops import verilog_of
+
+SIMS = ["verilator", pytest.param("icarus", marks=pytest.mark.skipif(
+    not have_icarus(), reason="Icarus Verilog (iverilog) is not installed"))]
+
+
+def run_cocotb(sim, top, bench, params, testcase=None):
+    """Build ``top``'s Verilog for ``params`` with ``sim`` (cached per configuration) and run the
+    cocotb module ``bench`` from tests/ against it."""
+    verilog = verilog_of(top, params)
+    if sim == "icarus":
+        verilog = for_icarus(verilog)
+    build_dir = BUILD / "cocotb" / f"{sim}-{top}-{config_hash(verilog)}"
+    build_dir.mkdir(parents=True, exist_ok=True)
+    src = build_dir / f"{top}.v"
+    if not src.exists() or src.read_text() != verilog:
+        src.write_text(verilog)
+    env = verilator_env() if sim == "verilator" else None
+    extra = {"PCNN_WIDTH": str(params.width), "PCNN_HEIGHT": str(params.height)}
+    with using_env(env if env is not None else dict(os.environ)):
+        runner = get_runner(sim)
+        runner.build(sources=[src], hdl_toplevel=top, build_dir=build_dir,
+                     build_args=VERILATOR_ARGS if sim == "verilator" else [],
+                     timescale=("1ns", "1ps"), log_file=build_dir / "build.log")
+        runner.test(test_module=bench, hdl_toplevel=top, build_dir=build_dir,
+                    test_dir=REPO / "tests", extra_env=extra, testcase=testcase,
+                    timescale=("1ns", "1ps"),
+                    results_xml=str(build_dir / f"{bench}-{testcase or 'all'}.xml"),
+                    log_file=build_dir / f"{bench}.log")
+
+
+@pytest.mark.parametrize("sim", SIMS)
+def test_pcnn_runner(sim):
+    run_cocotb(sim, "pcnn", "cocotb_pcnn", DEFAULT.replace(width=12, height=9))
+
+
+@pytest.mark.slow
+def test_pcnn_full_size_runner():
+    """One full 176x144 frame, per-cycle under cocotb + Verilator, gaps and stalls included."""
+    run_cocotb("verilator", "pcnn", "cocotb_pcnn", DEFAULT, testcase="frames_match_golden")
