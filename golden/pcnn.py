@@ -301,14 +301,17 @@ def relax(s, params=DEFAULT):
 
 
 def sweep_cycles(params=DEFAULT):
-    """Clock cycles of one sweep pass without stalls: every pixel, plus the window fill."""
-    return params.pixels + params.width + 2
+    """Clock cycles of one sweep pass without stalls: every pixel, plus the window's lag (the
+    stage-4 centre runs ``width + 7`` pixels behind the fetch: 3 cycles of frame-store read
+    latency, ``width + 1`` pixels of window, 3 pipeline stages before the neuron's last)."""
+    return params.pixels + params.width + 7
 
 
 def frame_cycles(sweeps, params=DEFAULT):
-    """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps, a one-cycle
-    turn-around between passes, and the output pass (one pixel a cycle, plus the read latency)."""
-    return sweeps * (sweep_cycles(params) + 1) + params.pixels + 1
+    """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps, one cycle
+    between passes to decide, and the output pass (one pixel a cycle plus 6 cycles through the
+    store's read pipeline and the output FIFO, until the last pixel has been taken)."""
+    return sweeps * (sweep_cycles(params) + 1) + params.pixels + 6
 
 
 @dataclass

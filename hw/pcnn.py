@@ -9,8 +9,9 @@ one neuron update per clock, in raster sweeps that alternate forward and backwar
 place; the same sweeps relax segment labels to the smallest pixel index of each segment.
 """
 
-from amaranth.hdl import Module, Mux, Signal
+from amaranth.hdl import Cat, Module, Mux, Signal
 from amaranth.lib import stream, wiring
+from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
@@ -25,7 +26,7 @@ from .layouts import (
     ramp_layout,
 )
 
-__all__ = ["Neuron", "DelayLine", "PcnnEngine", "stimulus_of", "check_params"]
+__all__ = ["Neuron", "DelayLine", "BankedStore", "PcnnEngine", "stimulus_of", "check_params"]
 
 
 def check_params(component, params):
@@ -46,10 +47,19 @@ def stimulus_of(depth, params):
 
 
 class Neuron(wiring.Component):
-    """The update datapath of one neuron: its new firing time and label from its neighbourhood.
+    """The update datapath of one neuron, pipelined: new firing time and label from the 3x3
+    window, one centre per enabled cycle.
 
-    Purely combinational. The eight neighbours come in the order of ``golden.pcnn._DIRS``
-    (row above left to right, left, right, row below left to right).
+    For the centre presented at stage 1 the results appear at ``t_new``/``lab_new`` three enabled
+    cycles later (stage 4), computed as ``golden.pcnn`` does::
+
+        T = min(t0, max(t1, min over similar neighbours j of T_j))
+        L = min(L, min over linked neighbours j of L_j)     (linked: similar, same T, fired)
+
+    The left neighbour is the previous centre, whose new values only exist one cycle before; so
+    stages 1-3 reduce the other seven neighbours to ``H = min(t0, max(t1, m7))`` and a label
+    minimum, and stage 4 only applies the left neighbour: ``T = min(H, max(t1, T_left))`` (when
+    similar) and one label comparison. That loop is the engine's critical feedback path.
 
     Parameters
     ----------
@@ -57,27 +67,39 @@ class Neuron(wiring.Component):
 
     Members
     -------
-    s, t, lab : In
-        The centre's stimulus, current firing time and current label.
-    t0, t1 : In
-        The centre's spontaneous and linking firing times (from the threshold ramp).
+    en : In(1)
+        Clock enable of the whole pipeline.
+    valid : In(1)
+        Stage 1 holds a real centre (else a bubble: nothing is written, nothing counts).
+    centre : In(pcnn_word_layout(params))
+        The centre's old word (stage 1).
+    nb : In(pcnn_word_layout(params)).array(8)
+        The neighbours (order of ``golden.pcnn._DIRS``: row above left to right, left, right, row
+        below left to right) as the sweep sees them: new values behind, old ones ahead. Only the
+        stimulus of the left one (index 3) is used; its new values come from ``prev``.
     present : In(8)
         Which neighbours lie inside the frame.
-    nb_s, nb_t, nb_lab : In(...).array(8)
-        The neighbours' stimuli, firing times and labels.
-    t_new, lab_new : Out
-        ``min(t0, max(t1, min_j T_j))`` over similar neighbours ``j``, and the smallest label of
-        the centre and its linked neighbours (similar and with the centre's firing time).
+    out_valid : Out(1)
+        Stage 4 holds a real centre.
+    out : Out(pcnn_word_layout(params))
+        Stage 4: the centre's stimulus with its new firing time and label.
+    changed_t, changed_l : Out(1)
+        Stage 4: the new firing time / label differ from the old ones.
+    prev : Out(pcnn_word_layout(params))
+        The previous stage-4 result (registered): the left neighbour of the current one, and the
+        source of the engine's row-above line buffer.
     """
+
+    STAGES = 4
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
-        tb, lb = params.t_bits, params.seg_bits
+        word = pcnn_word_layout(params)
         super().__init__({
-            "s": In(8), "t": In(tb), "lab": In(lb), "t0": In(tb), "t1": In(tb),
+            "en": In(1), "valid": In(1), "centre": In(word), "nb": In(word).array(8),
             "present": In(8),
-            "nb_s": In(8).array(8), "nb_t": In(tb).array(8), "nb_lab": In(lb).array(8),
-            "t_new": Out(tb), "lab_new": Out(lb),
+            "out_valid": Out(1), "out": Out(word), "changed_t": Out(1), "changed_l": Out(1),
+            "prev": Out(word),
         })
 
     @property
@@ -87,23 +109,82 @@ class Neuron(wiring.Component):
     def elaborate(self, platform):
         m = Module()
         p = self._params
+        tb, lb = p.t_bits, p.seg_bits
+        never, lmax = p.never, (1 << lb) - 1
+        word = pcnn_word_layout(p)
+        t0s, t1s = first_times(list(range(256)), p)
+        m.submodules.ramp = ramp = Memory(
+            shape=ramp_layout(p), depth=256,
+            init=[{"t0": int(a), "t1": int(b)} for a, b in zip(t0s, t1s)])
+        ramp_rd = ramp.read_port()
+
+        def stage(name, shape, value):
+            r = Signal(shape, name=name)
+            with m.If(self.en):
+                m.d.sync += r.eq(value)
+            return r
+
+        # Stage 1: similarity and link tests, masked candidates for the seven neighbours.
+        c = self.centre
+        fired = c.t != never
         sim = []
         for j in range(8):
-            diff = Mux(self.s > self.nb_s[j], self.s - self.nb_s[j], self.nb_s[j] - self.s)
-            sim.append(self.present[j] & (self.s != 0) & (self.nb_s[j] != 0) & (diff <= p.tau))
-        # Balanced trees of minima keep the logic depth at log2(8) comparators.
-        cand_t = [Mux(sim[j], self.nb_t[j], p.never) for j in range(8)]
-        fired = self.t != p.never
-        cand_l = [Mux(sim[j] & fired & (self.nb_t[j] == self.t), self.nb_lab[j],
-                      (1 << p.seg_bits) - 1) for j in range(8)]
-        cand_l.append(self.lab)
-        m_t = _min_tree(m, cand_t, p.t_bits, "mt")
-        m_l = _min_tree(m, cand_l, p.seg_bits, "ml")
-        up = Mux(self.t1 > m_t, self.t1, m_t)
+            s_j = self.nb[j].s
+            diff = Mux(c.s > s_j, c.s - s_j, s_j - c.s)
+            sim.append(self.present[j] & (c.s != 0) & (s_j != 0) & (diff <= p.tau))
+        m.d.comb += [ramp_rd.addr.eq(c.s), ramp_rd.en.eq(self.en)]
+        ct, cl = [], []
+        for j in (0, 1, 2, 4, 5, 6, 7):
+            nbj = self.nb[j]
+            ct.append(stage(f"ct{j}", tb, Mux(sim[j], nbj.t, never)))
+            cl.append(stage(f"cl{j}", lb,
+                            Mux(sim[j] & fired & (nbj.t == c.t), nbj.lab, lmax)))
+        v2 = stage("v2", 1, self.valid)
+        c2 = stage("c2", word, c)
+        sim_left2 = stage("sim_left2", 1, sim[3])
+
+        # Stage 2: minima; H = min(t0, max(t1, m7)); the label minimum down to two candidates.
+        m7 = _min_tree(m, ct, tb, "m7_")
+        la = _min_tree(m, cl[:4], lb, "la_")
+        lbv = _min_tree(m, cl[4:] + [c2.lab], lb, "lb_")
+        t0, t1 = ramp_rd.data.t0, ramp_rd.data.t1
+        up = Mux(t1 > m7, t1, m7)
+        h = Mux(t0 < up, t0, up)
+        v3 = stage("v3", 1, v2)
+        c3 = stage("c3", word, c2)
+        h3 = stage("h3", tb, h)
+        lo3 = stage("lo3", tb, t1)
+        la3 = stage("la3", lb, la)
+        lb3 = stage("lb3", lb, lbv)
+        sim_left3 = stage("sim_left3", 1, sim_left2)
+
+        # Stage 3: the label minimum of the seven neighbours and the centre.
+        v4 = stage("v4", 1, v3)
+        c4 = stage("c4", word, c3)
+        h4 = stage("h4", tb, h3)
+        lo4 = stage("lo4", tb, lo3)
+        b4 = stage("b4", lb, Mux(la3 < lb3, la3, lb3))
+        sim_left4 = stage("sim_left4", 1, sim_left3)
+
+        # Stage 4: the left neighbour (the previous result), a clamp and one comparison.
+        prev = Signal(word)
+        t_new = Signal(tb)
+        lab_new = Signal(lb)
+        # (Selecting h4 outright when the left neighbour is not similar also keeps a 4-state
+        # simulator from seeing an unknown ``prev`` through the comparisons.)
+        clamp_lo = Mux(lo4 > prev.t, lo4, prev.t)
+        m.d.comb += t_new.eq(Mux(sim_left4 & (clamp_lo < h4), clamp_lo, h4))
+        link_left = sim_left4 & (c4.t != never) & (prev.t == c4.t)
+        m.d.comb += lab_new.eq(Mux(link_left & (prev.lab < b4), prev.lab, b4))
         m.d.comb += [
-            self.t_new.eq(Mux(self.t0 < up, self.t0, up)),
-            self.lab_new.eq(m_l),
+            self.out_valid.eq(v4),
+            self.out.s.eq(c4.s), self.out.t.eq(t_new), self.out.lab.eq(lab_new),
+            self.changed_t.eq(t_new != c4.t),
+            self.changed_l.eq(lab_new != c4.lab),
+            self.prev.eq(prev),
         ]
+        with m.If(self.en & v4):
+            m.d.sync += prev.eq(self.out)
         return m
 
 
@@ -171,6 +252,79 @@ class DelayLine(wiring.Component):
         return m
 
 
+class BankedStore(wiring.Component):
+    """A frame-sized 1R1W memory built from banks of ``bank_depth`` words, with registered bank
+    outputs so that the block RAMs' slow clock-to-output never meets the bank multiplexer in one
+    cycle.
+
+    Read latency: ``r_data`` holds the word at the ``r_addr`` given three enabled cycles before
+    (``en`` gates all three stages). Writes take effect one cycle after ``w_en`` (the write
+    address and data are registered); a read issued after that sees the new word.
+
+    Members
+    -------
+    en : In(1)
+    r_addr : In(range(depth))
+    r_data : Out(shape)
+    w_addr : In(range(depth))
+    w_data : In(shape)
+    w_en : In(1)
+    """
+
+    LATENCY = 3
+
+    def __init__(self, shape, depth, bank_depth=2048):
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, not {depth}")
+        self._shape = shape
+        self._depth = depth
+        self._bank_depth = min(bank_depth, depth)
+        super().__init__({
+            "en": In(1), "r_addr": In(range(depth)), "r_data": Out(shape),
+            "w_addr": In(range(depth)), "w_data": In(shape), "w_en": In(1),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        bd = self._bank_depth
+        nbanks = (self._depth + bd - 1) // bd
+        abits = (bd - 1).bit_length()
+        wa = Signal(range(self._depth))
+        wd = Signal.like(self.w_data)
+        we = Signal()
+        m.d.sync += [wa.eq(self.w_addr), wd.eq(self.w_data), we.eq(self.w_en)]
+        sel1 = Signal(range(nbanks))
+        sel2 = Signal(range(nbanks))
+        with m.If(self.en):
+            m.d.sync += [sel1.eq(self.r_addr >> abits), sel2.eq(sel1)]
+        outs = []
+        for k in range(nbanks):
+            depth_k = min(bd, self._depth - k * bd)
+            mem = Memory(shape=self._shape, depth=depth_k, init=[])
+            m.submodules[f"bank{k}"] = mem
+            rd = mem.read_port()
+            wr = mem.write_port()
+            m.d.comb += [
+                rd.addr.eq(self.r_addr[:abits] if nbanks > 1 else self.r_addr),
+                rd.en.eq(self.en),
+                wr.addr.eq(wa[:abits] if nbanks > 1 else wa),
+                wr.data.eq(wd),
+                wr.en.eq(we & ((wa >> abits) == k)),
+            ]
+            q = Signal.like(self.r_data, name=f"q{k}")
+            with m.If(self.en):
+                m.d.sync += q.eq(rd.data)
+            outs.append(q)
+        out = Signal.like(self.r_data)
+        with m.If(self.en):
+            with m.Switch(sel2):
+                for k, q in enumerate(outs):
+                    with m.Case(k):
+                        m.d.sync += out.eq(q)
+        m.d.comb += self.r_data.eq(out)
+        return m
+
+
 class PcnnEngine(wiring.Component):
     """PCNN segmentation of depth frames, streaming in and out.
 
@@ -182,40 +336,44 @@ class PcnnEngine(wiring.Component):
     How a frame is processed:
 
     1. *Ingest + sweep 1.* Pixels are converted to stimuli and written to the frame store while a
-       forward relaxation sweep runs ``width + 2`` pixels behind the input.
+       forward relaxation sweep runs ``width + 7`` pixels behind the input.
     2. *Sweeps.* Backward and forward sweeps alternate. Each updates every pixel's firing time and
-       label in place from its 3x3 window (new values behind, old values ahead), so a sweep costs
-       ``width*height + width + 2`` cycles. Labels only count after a sweep left every firing time
-       unchanged (until then each sweep restarts them from the pixel index). The engine stops
-       after a sweep that changed nothing, or after ``params.max_sweeps`` (``converged`` = 0).
-    3. *Output.* One pixel per cycle from the frame store, then the summary.
+       label in place from its 3x3 window (new values behind, old values ahead; see
+       :class:`Neuron`), one pixel per cycle. Labels only count after a sweep left every firing
+       time unchanged (until then each sweep restarts them from the pixel index). The engine
+       stops after a sweep that changed nothing, or after ``params.max_sweeps`` (``converged``
+       = 0).
+    3. *Output.* One pixel per cycle from the frame store through an output FIFO, then the
+       summary.
+
+    Cycle counts are those of ``golden.pcnn.frame_cycles`` plus the stall cycles.
 
     Bad framing (see ``golden.pcnn.split_stream``): beats before a ``first`` are dropped and
     counted; ``last`` before the final pixel, or a ``first`` inside a frame, ends the frame as
-    ``short`` (the rest is invalid depth, the new ``first`` beat is kept for the next frame); a
-    final pixel without ``last`` sets ``long`` and the rest of that frame is dropped.
+    ``short`` (the rest is invalid depth; the new ``first`` beat starts the next frame); a final
+    pixel without ``last`` sets ``long`` and the rest of that frame is dropped.
 
     Parameters
     ----------
     params : PcnnParams
+        The engine needs ``width >= 5``.
 
     Members
     -------
     i : In(stream.Signature(depth_in_layout))
-        Depth pixels. ``ready`` may depend on ``valid`` and the payload (a ``first`` inside a
-        frame is held back until the frame is closed).
+        Depth pixels, through a 4-entry input FIFO (``ready`` does not depend on ``valid``).
     o : Out(stream.Signature(pcnn_out_layout(params)))
-        Results, raster order, with ``first``/``last``. Full backpressure.
+        Results, raster order, with ``first``/``last``, from an 8-entry FIFO. Full backpressure.
     summary : Out(stream.Signature(pcnn_summary_layout))
-        One per frame, valid after its last result pixel. The engine takes the next frame while a
-        summary waits, and stalls only when a second summary would overwrite it.
-
-    Latency: a frame's first result appears ``sweeps * (width*height + width + 3) + 1`` busy
-    cycles after its first pixel was accepted (see ``golden.pcnn.frame_cycles``).
+        One per frame, valid once its last result pixel has been taken. The engine takes the next
+        frame while a summary waits, and stalls only when a second one would overwrite it.
     """
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
+        if params.width < 5:
+            self._MustUse__silence = True
+            raise ValueError(f"the engine needs a frame width of at least 5, not {params.width}")
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(pcnn_out_layout(params))),
@@ -229,34 +387,39 @@ class PcnnEngine(wiring.Component):
     def elaborate(self, platform):
         m = Module()
         p = self._params
-        W, P = p.width, p.pixels
+        W, H, P = p.width, p.height, p.pixels
         word = pcnn_word_layout(p)
+        out_layout = pcnn_out_layout(p)
         never = p.never
+        LF = BankedStore.LATENCY
+        K = Neuron.STAGES - 1
+        a_start = W + 1 + LF                 # step at which the stage-1 centre is pixel 0
+        last_step = P - 1 + a_start + K      # step at which stage 4 holds pixel P-1
 
-        # Frame store, and the threshold-ramp table S -> (t0, t1) with one port for the input
-        # conversion and one for the window centre.
-        m.submodules.store = store = Memory(shape=word, depth=P, init=[])
-        rd = store.read_port()
-        wr = store.write_port()
-        t0s, t1s = first_times(list(range(256)), p)
-        m.submodules.ramp = ramp_mem = Memory(
-            shape=ramp_layout(p), depth=256,
-            init=[{"t0": int(a), "t1": int(b)} for a, b in zip(t0s, t1s)])
+        m.submodules.store = store = BankedStore(word, P)
+        m.submodules.fin = fin = SyncFIFOBuffered(width=depth_in_layout.size, depth=4)
+        m.submodules.fout = fout = SyncFIFOBuffered(width=out_layout.size, depth=8)
+        m.submodules.neuron = nrn = Neuron(p)
+        t0s, _ = first_times(list(range(256)), p)
+        m.submodules.ramp_in = ramp_mem = Memory(shape=p.t_bits, depth=256,
+                                                 init=[int(a) for a in t0s])
         ramp_in = ramp_mem.read_port()
-        ramp_c = ramp_mem.read_port()
 
         # ---- control state
-        fwd = Signal(init=1)           # direction of the current sweep
+        fwd = Signal(init=1)
         labels_valid = Signal(init=1)
         ch_t = Signal()
         ch_l = Signal()
         sweeps = Signal(8)
-        step = Signal(range(P + W + 3))  # sweep step: fetch pixel = step, centre = step - W - 2
-        fa = Signal(range(P))            # real address of the fetched pixel
-        ca = Signal(range(P))            # real address of the centre pixel
-        cx = Signal(range(W))
-        cy = Signal(range(p.height))
-        # ingest framing
+        conv = Signal()
+        step = Signal(range(last_step + 2))
+        fa = Signal(range(P))            # real address of the pixel fetched this step
+        fa1 = Signal(range(P))
+        fa2 = Signal(range(P))
+        fa3 = Signal(range(P))           # ... of the pixel in `src`
+        ax = Signal(range(W))            # virtual coordinates of the stage-1 centre
+        ay = Signal(range(H + 1))
+        ca = Signal(range(P))            # real address of the stage-4 centre
         started = Signal()
         ended = Signal()
         short = Signal()
@@ -264,106 +427,103 @@ class PcnnEngine(wiring.Component):
         dropped = Signal(16)
         cycles = Signal(32)
         stalls = Signal(32)
-        # output pass
-        oa = Signal(range(P + 1))
-        ob = Signal(range(P))
-        ov = Signal()
-        # summary
         sum_valid = Signal()
         sum_data = Signal(pcnn_summary_layout)
-        conv = Signal()
+        oa = Signal(range(P + 1))        # next address to read in the output pass
+        ov = Signal(LF)                  # output reads in flight, one bit per pipeline stage
+        oaddr = [Signal(range(P), name=f"oaddr{k}") for k in range(LF)]
 
-        adv = Signal()                 # the sweep pipeline takes a step this cycle
-        ingest = Signal()              # the current sweep is sweep 1 (source = input)
-        in_frame = Signal()            # counting cycles for this frame
+        adv = Signal()
+        ingest = Signal()
+        in_frame = Signal()
         stalled = Signal()
 
-        # ---- the source of the window: the pixel fetched in the previous step
-        in_s = Signal(8)
-        src_addr = Signal(range(P))
-        src = Signal(word)
-        m.d.comb += src.s.eq(Mux(ingest, in_s, rd.data.s))
-        m.d.comb += src.t.eq(Mux(ingest, ramp_in.data.t0, rd.data.t))
-        m.d.comb += src.lab.eq(Mux(ingest | ~labels_valid, src_addr, rd.data.lab))
-
-        # ---- window taps: o_k holds the old word of pixel centre+k, n_k the new word of
-        # centre-k (pixels already updated in this sweep).
-        o_w = Signal(word)      # centre + W
-        o_wm1 = Signal(word)    # centre + W - 1
-        o_0 = Signal(word)      # centre
-        r1 = Signal(word)       # centre - 1 (new)
-        n_wm1 = Signal(word)    # centre - W + 1 (new)
-        n_w = Signal(word)      # centre - W (new)
-        n_wp1 = Signal(word)    # centre - W - 1 (new)
-        with m.If(adv):
-            m.d.sync += [o_w.eq(src), o_wm1.eq(o_w)]
-        m.submodules.old_line = old_line = DelayLine(word, W - 2)
-        m.d.comb += [old_line.en.eq(adv), old_line.i.eq(o_wm1)]
-        o_1 = old_line.o        # centre + 1
-        with m.If(adv):
-            m.d.sync += o_0.eq(o_1)
-        m.submodules.new_line = new_line = DelayLine(word, W - 2)
-        m.d.comb += [new_line.en.eq(adv), new_line.i.eq(r1)]
-        m.d.comb += n_wm1.eq(new_line.o)
-        with m.If(adv):
-            m.d.sync += [n_w.eq(n_wm1), n_wp1.eq(n_w)]
-        m.d.comb += [ramp_c.addr.eq(o_1.s), ramp_c.en.eq(adv)]
-
-        # ---- the neuron update
-        m.submodules.neuron = nrn = Neuron(p)
-        nbs = [n_wp1, n_w, n_wm1, r1, o_1, o_wm1, o_w, src]
-        left, right = cx != 0, cx != W - 1
-        top, bottom = cy != 0, cy != p.height - 1
-        present = [top & left, top, top & right, left, right, bottom & left, bottom,
-                   bottom & right]
+        head = depth_in_layout(fin.r_data)
         m.d.comb += [
-            nrn.s.eq(o_0.s), nrn.t.eq(o_0.t), nrn.lab.eq(o_0.lab),
-            nrn.t0.eq(ramp_c.data.t0), nrn.t1.eq(ramp_c.data.t1),
-        ]
-        for j in range(8):
-            m.d.comb += [
-                nrn.present[j].eq(present[j]),
-                nrn.nb_s[j].eq(nbs[j].s), nrn.nb_t[j].eq(nbs[j].t), nrn.nb_lab[j].eq(nbs[j].lab),
-            ]
-        centre_on = step >= W + 2
-        new_word = Signal(word)
-        m.d.comb += [new_word.s.eq(o_0.s), new_word.t.eq(nrn.t_new),
-                     new_word.lab.eq(nrn.lab_new)]
-        with m.If(adv):
-            m.d.sync += r1.eq(new_word)
-        m.d.comb += [
-            wr.addr.eq(ca), wr.data.eq(new_word), wr.en.eq(adv & centre_on),
-        ]
-
-        # ---- fetch
-        fetch_on = step < P
-        beat_ok = Signal()  # the input beat (if any) this fetch needs is here
-        take = Signal()     # consume the input beat this cycle
-        drop = Signal()     # consume and discard it
-        fill = ended | (started & self.i.valid & self.i.p.first)
-        in_depth = Mux(fill, 0, self.i.p.depth)
-        m.d.comb += [ramp_in.addr.eq(stimulus_of(in_depth, p)), ramp_in.en.eq(adv)]
-
-        # Real addresses run up in forward sweeps and down in backward ones.
-        def step_addr(a):
-            return Mux(fwd, Mux(a == P - 1, 0, a + 1), Mux(a == 0, P - 1, a - 1))
-
-        out_rd_addr = Signal(range(P))
-        m.d.comb += [rd.addr.eq(Mux(adv, fa, out_rd_addr)), rd.en.eq(1)]
-
-        # ---- output stream and summary
-        out_adv = ~ov | self.o.ready
-        m.d.comb += [
-            self.o.valid.eq(ov),
-            self.o.p.t.eq(rd.data.t),
-            self.o.p.seg.eq(Mux(rd.data.t == never, p.no_segment, rd.data.lab)),
-            self.o.p.first.eq(ob == 0),
-            self.o.p.last.eq(ob == P - 1),
-            self.summary.valid.eq(sum_valid),
-            self.summary.p.eq(sum_data),
+            fin.w_data.eq(self.i.payload), fin.w_en.eq(self.i.valid),
+            self.i.ready.eq(fin.w_rdy),
+            self.o.valid.eq(fout.r_rdy), self.o.payload.eq(fout.r_data),
+            fout.r_en.eq(self.o.ready),
+            self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data),
         ]
         with m.If(self.summary.valid & self.summary.ready):
             m.d.sync += sum_valid.eq(0)
+
+        # ---- ingest conversion: three stages, like the frame store's read latency
+        fetch_on = step < P
+        fill = ended | (started & fin.r_rdy & head.first)
+        in_depth = Mux(fill, 0, head.depth)
+        in_s1 = Signal(8)
+        in_s2 = Signal(8)
+        in_t2 = Signal(p.t_bits)
+        in3 = Signal(word)
+        m.d.comb += [ramp_in.addr.eq(stimulus_of(in_depth, p)), ramp_in.en.eq(adv)]
+        with m.If(adv):
+            m.d.sync += [
+                in_s1.eq(stimulus_of(in_depth, p)),
+                in_s2.eq(in_s1), in_t2.eq(ramp_in.data),
+                in3.s.eq(in_s2), in3.t.eq(in_t2),
+                fa1.eq(fa), fa2.eq(fa1), fa3.eq(fa2),
+            ]
+
+        # ---- the window source: the word of pixel (step - 3), with labels restarted from the
+        # pixel index when the previous sweep changed a firing time
+        src = Signal(word)
+        m.d.comb += [
+            src.s.eq(Mux(ingest, in3.s, store.r_data.s)),
+            src.t.eq(Mux(ingest, in3.t, store.r_data.t)),
+            src.lab.eq(Mux(ingest | ~labels_valid, fa3, store.r_data.lab)),
+        ]
+
+        # ---- window taps for the stage-1 centre a: old words of a+W+1 .. a-1, new words of
+        # a-W-1 .. a-W+1 (from the neuron's results)
+        def reg(value, name):
+            r = Signal(word, name=name)
+            with m.If(adv):
+                m.d.sync += r.eq(value)
+            return r
+
+        def delay(value, n, name):
+            dl = DelayLine(word, n)
+            m.submodules[name] = dl
+            m.d.comb += [dl.en.eq(adv), dl.i.eq(value)]
+            return dl.o
+
+        o_wp1 = src                                  # a + W + 1
+        o_w = reg(o_wp1, "o_w")                      # a + W
+        o_wm1 = reg(o_w, "o_wm1")                    # a + W - 1
+        o_p1 = delay(o_wm1, W - 2, "old_line")       # a + 1
+        o_0 = reg(o_p1, "o_0")                       # a
+        o_m1 = reg(o_0, "o_m1")                      # a - 1 (its stimulus only)
+        n_wm1 = delay(nrn.prev, W - K - 2, "new_line")   # a - W + 1
+        n_w = reg(n_wm1, "n_w")                      # a - W
+        n_wp1 = reg(n_w, "n_wp1")                    # a - W - 1
+
+        a_on = (step >= a_start) & (step < a_start + P)
+        left, right = ax != 0, ax != W - 1
+        top, bottom = ay != 0, ay != H - 1
+        present = [top & left, top, top & right, left, right, bottom & left, bottom,
+                   bottom & right]
+        m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(o_0)]
+        for j, tap in enumerate([n_wp1, n_w, n_wm1, o_m1, o_p1, o_wm1, o_w, o_wp1]):
+            m.d.comb += [nrn.nb[j].eq(tap), nrn.present[j].eq(present[j])]
+        m.d.comb += [
+            store.w_addr.eq(ca), store.w_data.eq(nrn.out), store.w_en.eq(adv & nrn.out_valid),
+        ]
+        with m.If(adv & a_on):
+            m.d.sync += ax.eq(Mux(ax == W - 1, 0, ax + 1))
+            with m.If(ax == W - 1):
+                m.d.sync += ay.eq(ay + 1)
+
+        def step_addr(a):
+            return Mux(fwd, Mux(a == P - 1, 0, a + 1), Mux(a == 0, P - 1, a - 1))
+
+        with m.If(adv & nrn.out_valid):
+            m.d.sync += [
+                ch_t.eq(ch_t | nrn.changed_t),
+                ch_l.eq(ch_l | nrn.changed_l),
+                ca.eq(step_addr(ca)),
+            ]
 
         with m.If(in_frame):
             m.d.sync += cycles.eq(cycles + 1)
@@ -373,80 +533,95 @@ class PcnnEngine(wiring.Component):
         def start_sweep(forward):
             first_addr = Mux(forward, 0, P - 1)
             m.d.sync += [step.eq(0), fwd.eq(forward), fa.eq(first_addr), ca.eq(first_addr),
-                         cx.eq(0), cy.eq(0)]
+                         ax.eq(0), ay.eq(0)]
+
+        # Default: the frame store's read pipeline follows the sweep.
+        m.d.comb += [store.r_addr.eq(fa), store.en.eq(adv)]
 
         with m.FSM(init="INGEST"):
             with m.State("INGEST"):
-                # Sweep 1: the fetch takes pixels from the input stream.
                 m.d.comb += ingest.eq(1)
+                take = Signal()
+                drop = Signal()
+                need = Signal()
                 with m.If(~started):
                     # Waiting for a frame: drop beats until one carries `first`.
-                    m.d.comb += [
-                        drop.eq(self.i.valid & ~self.i.p.first),
-                        take.eq(self.i.valid & self.i.p.first),
-                        beat_ok.eq(self.i.valid & self.i.p.first),
-                    ]
+                    m.d.comb += [drop.eq(fin.r_rdy & ~head.first),
+                                 take.eq(fin.r_rdy & head.first),
+                                 adv.eq(fin.r_rdy & head.first)]
                     with m.If(drop & (dropped != 0xFFFF)):
                         m.d.sync += dropped.eq(dropped + 1)
                 with m.Elif(fetch_on & ~fill):
-                    m.d.comb += [take.eq(self.i.valid), beat_ok.eq(self.i.valid)]
+                    m.d.comb += [take.eq(fin.r_rdy), adv.eq(fin.r_rdy), need.eq(1)]
                 with m.Else():
-                    m.d.comb += beat_ok.eq(1)
+                    m.d.comb += adv.eq(1)
                 m.d.comb += [
-                    self.i.ready.eq(take | drop),
-                    adv.eq(beat_ok),
+                    fin.r_en.eq(take | drop),
                     in_frame.eq(started | take),
-                    stalled.eq(started & ~beat_ok),
+                    stalled.eq(need & ~fin.r_rdy),
                 ]
                 with m.If(take):
                     m.d.sync += started.eq(1)
-                    with m.If(self.i.p.last):
+                    with m.If(head.last):
                         m.d.sync += ended.eq(1)
                         with m.If(step != P - 1):
                             m.d.sync += short.eq(1)
                     with m.Elif(step == P - 1):
                         m.d.sync += long_.eq(1)
-                with m.If(started & fetch_on & ~ended & self.i.valid & self.i.p.first):
-                    # A new frame begins inside this one: close it as short.
+                with m.If(started & fetch_on & ~ended & fin.r_rdy & head.first):
+                    # A new frame begins inside this one: close this one as short.
                     m.d.sync += [ended.eq(1), short.eq(1)]
-                with m.If(adv & fetch_on):
-                    m.d.sync += [in_s.eq(stimulus_of(in_depth, p)), src_addr.eq(fa),
-                                 fa.eq(step_addr(fa))]
                 with m.If(adv):
                     m.d.sync += step.eq(step + 1)
-                    with m.If(step == P + W + 1):
+                    with m.If(fetch_on):
+                        m.d.sync += fa.eq(step_addr(fa))
+                    with m.If(step == last_step):
                         m.next = "TURN"
             with m.State("SWEEP"):
                 m.d.comb += [adv.eq(1), in_frame.eq(1)]
-                with m.If(fetch_on):
-                    m.d.sync += [src_addr.eq(fa), fa.eq(step_addr(fa))]
                 m.d.sync += step.eq(step + 1)
-                with m.If(step == P + W + 1):
+                with m.If(fetch_on):
+                    m.d.sync += fa.eq(step_addr(fa))
+                with m.If(step == last_step):
                     m.next = "TURN"
             with m.State("TURN"):
                 m.d.comb += in_frame.eq(1)
-                done = (labels_valid & ~ch_t & ~ch_l) | (sweeps + 1 == p.max_sweeps)
+                done = labels_valid & ~ch_t & ~ch_l
                 m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
-                with m.If(done):
-                    m.d.sync += [oa.eq(0), ov.eq(0), conv.eq(labels_valid & ~ch_t & ~ch_l)]
+                with m.If(done | (sweeps + 1 == p.max_sweeps)):
+                    m.d.sync += [oa.eq(0), ov.eq(0), conv.eq(done)]
                     m.next = "OUTPUT"
                 with m.Else():
                     m.d.sync += labels_valid.eq(~ch_t)
                     start_sweep(~fwd)
                     m.next = "SWEEP"
             with m.State("OUTPUT"):
-                # Waiting for the previous summary to be taken counts as a stall too.
-                m.d.comb += [in_frame.eq(1),
-                             stalled.eq((ov & ~self.o.ready) | ((oa == P) & ~ov & sum_valid))]
-                m.d.comb += out_rd_addr.eq(Mux(out_adv, oa, ob))
-                with m.If(out_adv):
-                    m.d.sync += [ov.eq(oa != P), ob.eq(Mux(oa == P, ob, oa))]
-                    with m.If(oa != P):
-                        m.d.sync += oa.eq(oa + 1)
-                    with m.Elif(~sum_valid):
-                        m.next = "FINISH"
+                # Reads flow through the store's pipeline into the output FIFO; a read is only
+                # issued when the FIFO has room for it and for those in flight, so the FIFO
+                # never overflows and, once full, never runs dry while reads are pending.
+                inflight = ov[0] + ov[1] + ov[2]
+                issue = (oa != P) & (fout.level + inflight < 8)
+                m.d.comb += [store.r_addr.eq(oa), store.en.eq(1), in_frame.eq(1)]
+                m.d.sync += [ov.eq(Cat(issue, ov[:-1])), oaddr[0].eq(oa)]
+                m.d.sync += [oaddr[k].eq(oaddr[k - 1]) for k in range(1, LF)]
+                with m.If(issue):
+                    m.d.sync += oa.eq(oa + 1)
+                r = store.r_data
+                res = Signal(out_layout)
+                m.d.comb += [
+                    res.t.eq(r.t),
+                    res.seg.eq(Mux(r.t == never, p.no_segment, r.lab)),
+                    res.first.eq(oaddr[LF - 1] == 0),
+                    res.last.eq(oaddr[LF - 1] == P - 1),
+                    fout.w_en.eq(ov[LF - 1]),
+                    fout.w_data.eq(res),
+                ]
+                drained = (oa == P) & (inflight == 0) & (fout.level == 0)
+                m.d.comb += stalled.eq((self.o.valid & ~self.o.ready) | (drained & sum_valid))
+                with m.If(drained & ~sum_valid):
+                    m.next = "FINISH"
             with m.State("FINISH"):
-                # The last result has been sent; publish the summary and reset for the next frame.
+                # The last result has been taken; publish the summary, reset for the next frame.
                 m.d.sync += [
                     sum_valid.eq(1),
                     sum_data.sweeps.eq(sweeps),
@@ -462,15 +637,4 @@ class PcnnEngine(wiring.Component):
                 ]
                 start_sweep(1)
                 m.next = "INGEST"
-
-        with m.If(adv & centre_on):
-            m.d.sync += [
-                ch_t.eq(ch_t | (nrn.t_new != o_0.t)),
-                ch_l.eq(ch_l | (nrn.lab_new != o_0.lab)),
-                ca.eq(step_addr(ca)),
-                cx.eq(Mux(cx == W - 1, 0, cx + 1)),
-            ]
-            with m.If(cx == W - 1):
-                m.d.sync += cy.eq(cy + 1)
         return m
-

@@ -35,26 +35,39 @@ def _write_json(path, obj):
     print(f"wrote {path}")
 
 
+def demo_clip():
+    """The default clip of ``pcnnpose sim``: the demo preset's walk through a cluttered room,
+    rendered into build/demo on first use."""
+    from hw.toolchain import BUILD
+    path = BUILD / "demo" / "clip_000.npz"
+    if not path.exists():
+        from .render_cmd import render
+        print(f"rendering the demo clips into {path.parent} (once)")
+        render(argparse.Namespace(out=str(path.parent), preset="demo", clips=None, frames=None,
+                                  mocap=None, seed=0))
+    return path
+
+
 def _load_frames(args, params):
-    """The frames to simulate: a clip file or folder, or the built-in stand-in scene."""
+    """The frames to simulate: a clip file or folder, the rendered demo clip, or the built-in
+    stand-in scene."""
     import numpy as np
-    if args.clip is None:
+    if args.standin or (args.clip is None and (params.width, params.height) != (176, 144)):
         from .standin import standin_clip
         frames = standin_clip(args.frames, params.width, params.height, seed=args.seed)
         return frames, f"built-in stand-in scene (seed {args.seed})"
-    try:
-        from .dataset import load_clip
-    except ImportError as e:
-        raise UsageError(f"cannot read clips: {e}") from None
-    clip = load_clip(args.clip)
-    depth = np.asarray(clip["depth"])
+    from .dataset import load_clip
+    clip = load_clip(args.clip if args.clip is not None else demo_clip())
+    depth = np.asarray(clip.depth)
     if depth.ndim != 3:
         raise UsageError(f"{args.clip}: depth must be (frames, height, width), not {depth.shape}")
     if depth.shape[1:] != (params.height, params.width):
         raise UsageError(f"{args.clip}: frames are {depth.shape[2]}x{depth.shape[1]}, the "
                          f"hardware is configured for {params.width}x{params.height} "
                          "(use --width/--height)")
-    return depth[:args.frames], str(args.clip)
+    if args.frames > depth.shape[0]:
+        print(f"note: the clip has {depth.shape[0]} frames; simulating all of them")
+    return depth[:args.frames], str(args.clip or demo_clip())
 
 
 def cmd_sim(args):
@@ -143,8 +156,10 @@ def build_parser():
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("sim", help="stream frames through the hardware and compare with golden")
-    p.add_argument("--clip", default=None, help="clip (.npz or PNG folder); default: built-in "
-                   "stand-in scene")
+    p.add_argument("--clip", default=None, help="clip (.npz or PNG folder); default: the "
+                   "rendered demo clip (build/demo/clip_000.npz)")
+    p.add_argument("--standin", action="store_true", help="use the built-in stand-in scene "
+                   "instead of a clip (also the default for non-default --width/--height)")
     p.add_argument("--frames", type=int, default=4, help="frames to simulate (default 4)")
     p.add_argument("--stages", default="pcnn", help="comma-separated stages (default pcnn)")
     p.add_argument("--simulator", choices=["verilator", "amaranth"], default="verilator")
