@@ -302,9 +302,9 @@ def relax(s, params=DEFAULT):
 
 def sweep_cycles(params=DEFAULT):
     """Clock cycles of one sweep pass without stalls: every pixel, plus the window's lag (the
-    stage-4 centre runs ``width + 7`` pixels behind the fetch: 3 cycles of frame-store read
-    latency, ``width + 1`` pixels of window, 3 pipeline stages before the neuron's last)."""
-    return params.pixels + params.width + 7
+    neuron's last stage runs ``width + 9`` pixels behind the fetch: 3 cycles of frame-store read
+    latency, ``width + 1`` pixels of window, 5 pipeline stages before the neuron's last)."""
+    return params.pixels + params.width + 9
 
 
 def frame_cycles(sweeps, params=DEFAULT):

@@ -50,15 +50,15 @@ class Neuron(wiring.Component):
     """The update datapath of one neuron, pipelined: new firing time and label from the 3x3
     window, one centre per enabled cycle.
 
-    For the centre presented at stage 1 the results appear at ``t_new``/``lab_new`` three enabled
-    cycles later (stage 4), computed as ``golden.pcnn`` does::
+    For the centre presented at stage 1 the results appear at ``out`` five enabled cycles later
+    (stage 6), computed as ``golden.pcnn`` does::
 
         T = min(t0, max(t1, min over similar neighbours j of T_j))
         L = min(L, min over linked neighbours j of L_j)     (linked: similar, same T, fired)
 
     The left neighbour is the previous centre, whose new values only exist one cycle before; so
     stages 1-3 reduce the other seven neighbours to ``H = min(t0, max(t1, m7))`` and a label
-    minimum, and stage 4 only applies the left neighbour: ``T = min(H, max(t1, T_left))`` (when
+    minimum (at most two comparator levels a stage), and stage 6 only applies the left neighbour: ``T = min(H, max(t1, T_left))`` (when
     similar) and one label comparison. That loop is the engine's critical feedback path.
 
     Parameters
@@ -80,17 +80,17 @@ class Neuron(wiring.Component):
     present : In(8)
         Which neighbours lie inside the frame.
     out_valid : Out(1)
-        Stage 4 holds a real centre.
+        Stage 6 holds a real centre.
     out : Out(pcnn_word_layout(params))
-        Stage 4: the centre's stimulus with its new firing time and label.
+        Stage 6: the centre's stimulus with its new firing time and label.
     changed_t, changed_l : Out(1)
-        Stage 4: the new firing time / label differ from the old ones.
+        Stage 6: the new firing time / label differ from the old ones.
     prev : Out(pcnn_word_layout(params))
-        The previous stage-4 result (registered): the left neighbour of the current one, and the
+        The previous stage-6 result (registered): the left neighbour of the current one, and the
         source of the engine's row-above line buffer.
     """
 
-    STAGES = 4
+    STAGES = 6
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
@@ -143,30 +143,37 @@ class Neuron(wiring.Component):
         c2 = stage("c2", word, c)
         sim_left2 = stage("sim_left2", 1, sim[3])
 
-        # Stage 2: minima; H = min(t0, max(t1, m7)); the label minimum down to two candidates.
-        m7 = _min_tree(m, ct, tb, "m7_")
-        la = _min_tree(m, cl[:4], lb, "la_")
-        lbv = _min_tree(m, cl[4:] + [c2.lab], lb, "lb_")
-        t0, t1 = ramp_rd.data.t0, ramp_rd.data.t1
+        # Stages 2-5: the minima over the seven neighbours as trees of at most two comparator
+        # levels a stage, then H = min(t0, max(t1, m7)).
+        def carry(name, shape, value, n):
+            for k in range(n):
+                value = stage(f"{name}_{k}", shape, value)
+            return value
+
+        def halve(values, width, name):
+            out = []
+            for k in range(0, len(values) - 1, 2):
+                a, b = values[k], values[k + 1]
+                out.append(stage(f"{name}{k}", width, Mux(a < b, a, b)))
+            if len(values) % 2:
+                out.append(stage(f"{name}{len(values) - 1}", width, values[-1]))
+            return out
+
+        ramp2 = stage("ramp2", ramp_layout(p), ramp_rd.data)
+        ct, cl = halve(ct, tb, "t2_"), halve(cl + [c2.lab], lb, "l2_")       # stage 2
+        ct, cl = halve(ct, tb, "t3_"), halve(cl, lb, "l3_")                  # stage 3
+        (m7,), (b4,) = halve(ct, tb, "t4_"), halve(cl, lb, "l4_")            # stage 4
+        ramp4 = carry("ramp", ramp_layout(p), ramp2, 2)
+        t0, t1 = ramp4.t0, ramp4.t1
         up = Mux(t1 > m7, t1, m7)
-        h = Mux(t0 < up, t0, up)
-        v3 = stage("v3", 1, v2)
-        c3 = stage("c3", word, c2)
-        h3 = stage("h3", tb, h)
-        lo3 = stage("lo3", tb, t1)
-        la3 = stage("la3", lb, la)
-        lb3 = stage("lb3", lb, lbv)
-        sim_left3 = stage("sim_left3", 1, sim_left2)
+        h4 = stage("h5", tb, Mux(t0 < up, t0, up))                           # stage 5
+        lo4 = stage("lo5", tb, t1)
+        b4 = stage("b5", lb, b4)
+        v4 = carry("v", 1, v2, 4)
+        c4 = carry("c", word, c2, 4)
+        sim_left4 = carry("sim_left", 1, sim_left2, 4)
 
-        # Stage 3: the label minimum of the seven neighbours and the centre.
-        v4 = stage("v4", 1, v3)
-        c4 = stage("c4", word, c3)
-        h4 = stage("h4", tb, h3)
-        lo4 = stage("lo4", tb, lo3)
-        b4 = stage("b4", lb, Mux(la3 < lb3, la3, lb3))
-        sim_left4 = stage("sim_left4", 1, sim_left3)
-
-        # Stage 4: the left neighbour (the previous result), a clamp and one comparison.
+        # Stage 6: the left neighbour (the previous result), a clamp and one comparison.
         prev = Signal(word)
         t_new = Signal(tb)
         lab_new = Signal(lb)
@@ -336,7 +343,7 @@ class PcnnEngine(wiring.Component):
     How a frame is processed:
 
     1. *Ingest + sweep 1.* Pixels are converted to stimuli and written to the frame store while a
-       forward relaxation sweep runs ``width + 7`` pixels behind the input.
+       forward relaxation sweep runs ``width + 9`` pixels behind the input.
     2. *Sweeps.* Backward and forward sweeps alternate. Each updates every pixel's firing time and
        label in place from its 3x3 window (new values behind, old values ahead; see
        :class:`Neuron`), one pixel per cycle. Labels only count after a sweep left every firing
@@ -356,7 +363,8 @@ class PcnnEngine(wiring.Component):
     Parameters
     ----------
     params : PcnnParams
-        The engine needs ``width >= 5``.
+        The engine needs ``width >= 7`` (the row above must be final before the window
+        reaches it).
 
     Members
     -------
@@ -371,9 +379,10 @@ class PcnnEngine(wiring.Component):
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
-        if params.width < 5:
+        if params.width < Neuron.STAGES + 1:
             self._MustUse__silence = True
-            raise ValueError(f"the engine needs a frame width of at least 5, not {params.width}")
+            raise ValueError(f"the engine needs a frame width of at least {Neuron.STAGES + 1}, "
+                             f"not {params.width}")
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(pcnn_out_layout(params))),
@@ -394,7 +403,7 @@ class PcnnEngine(wiring.Component):
         LF = BankedStore.LATENCY
         K = Neuron.STAGES - 1
         a_start = W + 1 + LF                 # step at which the stage-1 centre is pixel 0
-        last_step = P - 1 + a_start + K      # step at which stage 4 holds pixel P-1
+        last_step = P - 1 + a_start + K      # step at which the last stage holds pixel P-1
 
         m.submodules.store = store = BankedStore(word, P)
         m.submodules.fin = fin = SyncFIFOBuffered(width=depth_in_layout.size, depth=4)
@@ -419,7 +428,7 @@ class PcnnEngine(wiring.Component):
         fa3 = Signal(range(P))           # ... of the pixel in `src`
         ax = Signal(range(W))            # virtual coordinates of the stage-1 centre
         ay = Signal(range(H + 1))
-        ca = Signal(range(P))            # real address of the stage-4 centre
+        ca = Signal(range(P))            # real address of the last stage's centre
         started = Signal()
         ended = Signal()
         short = Signal()

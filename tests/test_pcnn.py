@@ -181,7 +181,7 @@ def test_spiral_needs_many_sweeps():
 
 def test_frame_cycles():
     p = SMALL
-    assert pcnn.frame_cycles(3, p) == 3 * (p.pixels + p.width + 8) + p.pixels + 6
+    assert pcnn.frame_cycles(3, p) == 3 * (p.pixels + p.width + 10) + p.pixels + 6
 
 
 # ---------------------------------------------------------------- golden: stream framing
@@ -257,7 +257,7 @@ def test_engine_random_frames_back_to_back(stalls):
     _check(out, frames, p, stalls)
 
 
-@pytest.mark.parametrize("shape", [(3, 5), (4, 6), (3, 9)])
+@pytest.mark.parametrize("shape", [(3, 7), (4, 8), (5, 9)])
 def test_engine_minimum_frames(shape):
     h, w = shape
     p = PcnnParams(width=w, height=h)
@@ -289,7 +289,7 @@ def test_engine_parameters_reach_the_hardware():
 def test_engine_recovers_from_bad_framing():
     """Short, long, and interrupted frames are flagged as golden's split_stream says, and the
     frames after them come out right."""
-    p = PcnnParams(width=5, height=4)
+    p = PcnnParams(width=7, height=4)
     rng = np.random.default_rng(2)
     good = random_frames(rng, 5, p.height, p.width)
     d0, f0, l0 = beats_of(good)
@@ -320,8 +320,8 @@ def test_engine_recovers_from_bad_framing():
 def test_engine_rejects_bad_parameters():
     with pytest.raises(TypeError):
         PcnnEngine({"width": 5})
-    with pytest.raises(ValueError, match="width of at least 5"):
-        PcnnEngine(PcnnParams(width=4, height=3))
+    with pytest.raises(ValueError, match="width of at least 7"):
+        PcnnEngine(PcnnParams(width=6, height=3))
     with pytest.raises(ValueError, match="threshold ramp"):
         PcnnParams(theta0=100, delta=8, n_iter=32)
     with pytest.raises(TypeError, match="unknown"):
@@ -331,11 +331,11 @@ def test_engine_rejects_bad_parameters():
 def test_stimulus_in_hardware_equals_golden():
     """Every depth bucket edge goes through the engine's conversion (via the firing times of an
     isolated pixel) as golden's ``stimulus`` says."""
-    p = PcnnParams(width=5, height=3, delta=1, n_iter=63, theta0=255, beta=0, tau=0)
+    p = PcnnParams(width=7, height=3, delta=1, n_iter=63, theta0=255, beta=0, tau=0)
     depths = [0, 1, p.near_mm, p.near_mm + 31, p.near_mm + 32, 2047, 2048, 9000, 65535]
     frames = []
     for v in depths:
-        d = np.zeros((3, 5), dtype=np.uint16)
+        d = np.zeros((3, 7), dtype=np.uint16)
         d[1, 1] = v
         frames.append(d)
     out = rtl_pcnn(PcnnEngine(p), frames)
