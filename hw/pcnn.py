@@ -214,8 +214,9 @@ def _min_tree(m, values, width, name):
 class DelayLine(wiring.Component):
     """A fixed delay of ``length`` advances, with a clock enable.
 
-    ``o`` equals the ``i`` of ``length`` enabled cycles ago. Lengths up to 2 are registers; longer
-    ones are a ``length - 1`` deep memory (read-before-write, one cycle read latency).
+    ``o`` equals the ``i`` of ``length`` enabled cycles ago. Lengths up to 3 are registers;
+    longer ones are a ``length - 2`` deep memory (read-before-write, one cycle read latency)
+    followed by a register, so a block RAM's slow clock-to-output ends at a flip-flop.
 
     Members
     -------
@@ -234,9 +235,7 @@ class DelayLine(wiring.Component):
     def elaborate(self, platform):
         m = Module()
         n = self._length
-        if n == 0:
-            m.d.comb += self.o.eq(self.i)
-        elif n <= 2:
+        if n <= 3:
             prev = self.i
             for k in range(n):
                 r = Signal.like(self.i, name=f"r{k}")
@@ -245,17 +244,18 @@ class DelayLine(wiring.Component):
                 prev = r
             m.d.comb += self.o.eq(prev)
         else:
-            m.submodules.mem = mem = Memory(shape=self._shape, depth=n - 1, init=[])
+            m.submodules.mem = mem = Memory(shape=self._shape, depth=n - 2, init=[])
             wr = mem.write_port()
             rd = mem.read_port()
-            ptr = Signal(range(n - 1))
+            ptr = Signal(range(n - 2))
+            out = Signal.like(self.i)
             m.d.comb += [
                 wr.addr.eq(ptr), wr.data.eq(self.i), wr.en.eq(self.en),
                 rd.addr.eq(ptr), rd.en.eq(self.en),
-                self.o.eq(rd.data),
+                self.o.eq(out),
             ]
             with m.If(self.en):
-                m.d.sync += ptr.eq(Mux(ptr == n - 2, 0, ptr + 1))
+                m.d.sync += [ptr.eq(Mux(ptr == n - 3, 0, ptr + 1)), out.eq(rd.data)]
         return m
 
 
@@ -439,6 +439,7 @@ class PcnnEngine(wiring.Component):
         sum_valid = Signal()
         sum_data = Signal(pcnn_summary_layout)
         oa = Signal(range(P + 1))        # next address to read in the output pass
+        more = Signal()                  # oa != P
         ov = Signal(LF)                  # output reads in flight, one bit per pipeline stage
         oaddr = [Signal(range(P), name=f"oaddr{k}") for k in range(LF)]
 
@@ -459,7 +460,20 @@ class PcnnEngine(wiring.Component):
             m.d.sync += sum_valid.eq(0)
 
         # ---- ingest conversion: three stages, like the frame store's read latency
-        fetch_on = step < P
+        # Control flags are registers, set one step ahead from the counters, so no counter
+        # comparison sits in front of the pipeline's enable.
+        fetch_on = Signal(init=1)        # step < P
+        final_fetch = Signal()           # step == P - 1
+        a_on = Signal()                  # the stage-1 centre is a pixel: a_start <= step < +P
+        at_last = Signal()               # step == last_step
+        with m.If(adv):
+            m.d.sync += [final_fetch.eq(step == P - 2), at_last.eq(step == last_step - 1)]
+            with m.If(step == P - 1):
+                m.d.sync += fetch_on.eq(0)
+            with m.If(step == a_start - 1):
+                m.d.sync += a_on.eq(1)
+            with m.If(step == a_start + P - 1):
+                m.d.sync += a_on.eq(0)
         fill = ended | (started & fin.r_rdy & head.first)
         in_depth = Mux(fill, 0, head.depth)
         in_s1 = Signal(8)
@@ -508,9 +522,8 @@ class PcnnEngine(wiring.Component):
         n_w = reg(n_wm1, "n_w")                      # a - W
         n_wp1 = reg(n_w, "n_wp1")                    # a - W - 1
 
-        a_on = (step >= a_start) & (step < a_start + P)
-        left, right = ax != 0, ax != W - 1
-        top, bottom = ay != 0, ay != H - 1
+        left, right = Signal(), Signal(init=1)
+        top, bottom = Signal(), Signal(init=1)
         present = [top & left, top, top & right, left, right, bottom & left, bottom,
                    bottom & right]
         m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(o_0)]
@@ -520,9 +533,11 @@ class PcnnEngine(wiring.Component):
             store.w_addr.eq(ca), store.w_data.eq(nrn.out), store.w_en.eq(adv & nrn.out_valid),
         ]
         with m.If(adv & a_on):
-            m.d.sync += ax.eq(Mux(ax == W - 1, 0, ax + 1))
             with m.If(ax == W - 1):
-                m.d.sync += ay.eq(ay + 1)
+                m.d.sync += [ax.eq(0), ay.eq(ay + 1), left.eq(0), right.eq(1), top.eq(1),
+                             bottom.eq(ay + 1 != H - 1)]
+            with m.Else():
+                m.d.sync += [ax.eq(ax + 1), left.eq(1), right.eq(ax + 1 != W - 1)]
 
         def step_addr(a):
             return Mux(fwd, Mux(a == P - 1, 0, a + 1), Mux(a == 0, P - 1, a - 1))
@@ -542,7 +557,8 @@ class PcnnEngine(wiring.Component):
         def start_sweep(forward):
             first_addr = Mux(forward, 0, P - 1)
             m.d.sync += [step.eq(0), fwd.eq(forward), fa.eq(first_addr), ca.eq(first_addr),
-                         ax.eq(0), ay.eq(0)]
+                         ax.eq(0), ay.eq(0), left.eq(0), right.eq(1), top.eq(0), bottom.eq(1),
+                         fetch_on.eq(1), final_fetch.eq(0), a_on.eq(0), at_last.eq(0)]
 
         # Default: the frame store's read pipeline follows the sweep.
         m.d.comb += [store.r_addr.eq(fa), store.en.eq(adv)]
@@ -573,9 +589,9 @@ class PcnnEngine(wiring.Component):
                     m.d.sync += started.eq(1)
                     with m.If(head.last):
                         m.d.sync += ended.eq(1)
-                        with m.If(step != P - 1):
+                        with m.If(~final_fetch):
                             m.d.sync += short.eq(1)
-                    with m.Elif(step == P - 1):
+                    with m.Elif(final_fetch):
                         m.d.sync += long_.eq(1)
                 with m.If(started & fetch_on & ~ended & fin.r_rdy & head.first):
                     # A new frame begins inside this one: close this one as short.
@@ -584,21 +600,21 @@ class PcnnEngine(wiring.Component):
                     m.d.sync += step.eq(step + 1)
                     with m.If(fetch_on):
                         m.d.sync += fa.eq(step_addr(fa))
-                    with m.If(step == last_step):
+                    with m.If(at_last):
                         m.next = "TURN"
             with m.State("SWEEP"):
                 m.d.comb += [adv.eq(1), in_frame.eq(1)]
                 m.d.sync += step.eq(step + 1)
                 with m.If(fetch_on):
                     m.d.sync += fa.eq(step_addr(fa))
-                with m.If(step == last_step):
+                with m.If(at_last):
                     m.next = "TURN"
             with m.State("TURN"):
                 m.d.comb += in_frame.eq(1)
                 done = labels_valid & ~ch_t & ~ch_l
                 m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
                 with m.If(done | (sweeps + 1 == p.max_sweeps)):
-                    m.d.sync += [oa.eq(0), ov.eq(0), conv.eq(done)]
+                    m.d.sync += [oa.eq(0), more.eq(1), ov.eq(0), conv.eq(done)]
                     m.next = "OUTPUT"
                 with m.Else():
                     m.d.sync += labels_valid.eq(~ch_t)
@@ -609,12 +625,12 @@ class PcnnEngine(wiring.Component):
                 # issued when the FIFO has room for it and for those in flight, so the FIFO
                 # never overflows and, once full, never runs dry while reads are pending.
                 inflight = ov[0] + ov[1] + ov[2]
-                issue = (oa != P) & (fout.level + inflight < 8)
+                issue = more & (fout.level + inflight < 8)
                 m.d.comb += [store.r_addr.eq(oa), store.en.eq(1), in_frame.eq(1)]
                 m.d.sync += [ov.eq(Cat(issue, ov[:-1])), oaddr[0].eq(oa)]
                 m.d.sync += [oaddr[k].eq(oaddr[k - 1]) for k in range(1, LF)]
                 with m.If(issue):
-                    m.d.sync += oa.eq(oa + 1)
+                    m.d.sync += [oa.eq(oa + 1), more.eq(oa != P - 1)]
                 r = store.r_data
                 res = Signal(out_layout)
                 m.d.comb += [
@@ -625,7 +641,7 @@ class PcnnEngine(wiring.Component):
                     fout.w_en.eq(ov[LF - 1]),
                     fout.w_data.eq(res),
                 ]
-                drained = (oa == P) & (inflight == 0) & (fout.level == 0)
+                drained = ~more & (inflight == 0) & (fout.level == 0)
                 m.d.comb += stalled.eq((self.o.valid & ~self.o.ready) | (drained & sum_valid))
                 with m.If(drained & ~sum_valid):
                     m.next = "FINISH"
