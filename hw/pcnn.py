@@ -57,9 +57,10 @@ class Neuron(wiring.Component):
         L = min(L, min over linked neighbours j of L_j)     (linked: similar, same T, fired)
 
     The left neighbour is the previous centre, whose new values only exist one cycle before; so
-    stages 1-3 reduce the other seven neighbours to ``H = min(t0, max(t1, m7))`` and a label
-    minimum (at most two comparator levels a stage), and stage 6 only applies the left neighbour: ``T = min(H, max(t1, T_left))`` (when
-    similar) and one label comparison. That loop is the engine's critical feedback path.
+    stages 1-5 reduce the other seven neighbours to ``H = min(t0, max(t1, m7))`` and a label
+    minimum (at most two comparator levels a stage), and stage 6 only applies the left
+    neighbour: ``T = min(H, max(t1, T_left))`` (when similar) and one label comparison. That loop
+    is the engine's only feedback path.
 
     Parameters
     ----------

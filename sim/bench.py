@@ -22,11 +22,18 @@ def _rate(fn, items):
 
 
 def run_bench(frames=8, seed=1, log=print):
+    """The figures of ``make bench``. The scene set is fixed: the first ``frames`` frames of the
+    rendered demo clip (``build/demo/clip_000.npz``, seed 0) and of the stand-in scene (seed
+    ``seed``)."""
+    from .cli import demo_clip
+    from .dataset import load_clip
     p = DEFAULT
-    clip = standin_clip(frames, p.width, p.height, seed=seed)
+    demo = load_clip(demo_clip()).depth[:frames]
+    clip = np.concatenate([demo, standin_clip(frames, p.width, p.height, seed=seed)])
     res = {"machine": {"python": platform.python_version(), "cpu": platform.processor() or
                        platform.machine()},
-           "scene": f"standin_clip(frames={frames}, seed={seed}), {p.width}x{p.height}"}
+           "scene": f"demo clip_000 frames 0..{frames - 1} + standin_clip(frames={frames}, "
+                    f"seed={seed}), {p.width}x{p.height}"}
 
     stim = [pcnn.stimulus(f, p) for f in clip]
     lit = _rate(lambda s: pcnn.segments(pcnn.literal(s, p), s, p), stim)
@@ -52,7 +59,10 @@ def run_bench(frames=8, seed=1, log=print):
         "cycles_per_s": j["sim_cycles_per_s"],
         "mismatches": j["mismatches"],
     }
+    demo_cyc = cyc[:len(demo)]
     res["cycles"] = {
+        "demo_pcnn_per_pixel_mean": round(float(np.mean(demo_cyc)) / p.pixels, 3),
+        "demo_pcnn_per_pixel_max": round(max(demo_cyc) / p.pixels, 3),
         "pcnn_per_frame_mean": float(np.mean(cyc)),
         "pcnn_per_frame_max": int(max(cyc)),
         "pcnn_per_pixel_mean": round(float(np.mean(cyc)) / p.pixels, 3),
@@ -63,7 +73,8 @@ def run_bench(frames=8, seed=1, log=print):
     log(f"co-simulation (Verilator): {j['sim_frames_per_s']} frames/s, "
         f"{j['sim_cycles_per_s']} cycles/s, {j['mismatches']} mismatches")
     log(f"PCNN cycles/frame: mean {np.mean(cyc):.0f} (= {np.mean(cyc) / p.pixels:.2f}/pixel), "
-        f"max {max(cyc)}; sweeps {j['sweeps']}")
+        f"max {max(cyc)}; demo clip {np.mean(demo_cyc) / p.pixels:.2f}/pixel mean, "
+        f"{max(demo_cyc) / p.pixels:.2f} max; sweeps {j['sweeps']}")
 
     try:
         from .render import bench_render
