@@ -3,7 +3,7 @@ engine against golden under input gaps and output stalls."""
 
 import numpy as np
 import pytest
-from rtl import beats_of, rtl_pcnn, rtl_pcnn_stream, stall_pattern
+from rtl import beats_of, rtl_pcnn, rtl_pcnn_stream
 from scenes import edge_frames, random_frames, spiral_frame
 
 from golden import pcnn
@@ -217,14 +217,14 @@ def test_split_stream_rules():
 
 STALLS = {
     "none": {},
-    "gaps": {"in_gaps": 0.4},
-    "backpressure": {"out_stalls": 0.4},
-    "both": {"in_gaps": 0.3, "out_stalls": 0.5, "sum_stalls": 0.7},
+    "gaps": {"in_gap": 0.4},
+    "backpressure": {"out_stall": 0.4},
+    "both": {"in_gap": 0.3, "out_stall": 0.5, "sum_stall": 0.7},
 }
 
 
 def _stalls(name, seed):
-    return {k: stall_pattern(seed + i, prob) for i, (k, prob) in enumerate(STALLS[name].items())}
+    return dict(STALLS[name], seed=seed)
 
 
 def _check(out, frames, p, stalls_name):
@@ -244,7 +244,7 @@ def _check(out, frames, p, stalls_name):
 def test_engine_edge_cases(case, stalls):
     p = SMALL
     d = edge_frames(p.height, p.width, p)[case]
-    out = rtl_pcnn(PcnnEngine(p), [d], **_stalls(stalls, 17))
+    out = rtl_pcnn(p, [d], **_stalls(stalls, 17))
     _check(out, [d], p, stalls)
 
 
@@ -253,7 +253,7 @@ def test_engine_random_frames_back_to_back(stalls):
     p = SMALL
     rng = np.random.default_rng(3)
     frames = random_frames(rng, 4, p.height, p.width)
-    out = rtl_pcnn(PcnnEngine(p), frames, **_stalls(stalls, 5))
+    out = rtl_pcnn(p, frames, **_stalls(stalls, 5))
     _check(out, frames, p, stalls)
 
 
@@ -263,7 +263,7 @@ def test_engine_minimum_frames(shape):
     p = PcnnParams(width=w, height=h)
     rng = np.random.default_rng(h * w)
     frames = random_frames(rng, 3, h, w) + [edge_frames(h, w, p)["checkerboard"]]
-    out = rtl_pcnn(PcnnEngine(p), frames, **_stalls("both", 9))
+    out = rtl_pcnn(p, frames, **_stalls("both", 9))
     _check(out, frames, p, "both")
 
 
@@ -272,7 +272,7 @@ def test_engine_max_sweeps_flag():
     d = spiral_frame(9, 9, p)
     ref = pcnn.ref_pcnn(d, p)
     assert not ref.converged
-    out = rtl_pcnn(PcnnEngine(p), [d])
+    out = rtl_pcnn(p, [d])
     _check(out, [d], p, "none")
 
 
@@ -282,7 +282,7 @@ def test_engine_parameters_reach_the_hardware():
     frames = random_frames(rng, 2, 9, 12)
     for p in (SMALL.replace(delta=3, beta=40, tau=6), SMALL.replace(near_mm=1500, shift=3,
                                                                    beta=0, tau=0)):
-        out = rtl_pcnn(PcnnEngine(p), frames)
+        out = rtl_pcnn(p, frames)
         _check(out, frames, p, "none")
 
 
@@ -310,7 +310,7 @@ def test_engine_recovers_from_bad_framing():
     assert [(w.short, w.long, w.dropped) for w in want] == [
         (False, False, 2), (True, False, 0), (False, True, 0), (True, False, 3),
         (False, False, 0)]
-    out = rtl_pcnn_stream(PcnnEngine(p), d, f, l, len(want), **_stalls("both", 4))
+    out = rtl_pcnn_stream(p, d, f, l, len(want), **_stalls("both", 4))
     for got, w in zip(out, want):
         ref = pcnn.ref_pcnn(w.depth, p)
         assert np.array_equal(got["t"], ref.t) and np.array_equal(got["seg"], ref.seg)
@@ -338,7 +338,7 @@ def test_stimulus_in_hardware_equals_golden():
         d = np.zeros((3, 7), dtype=np.uint16)
         d[1, 1] = v
         frames.append(d)
-    out = rtl_pcnn(PcnnEngine(p), frames)
+    out = rtl_pcnn(p, frames)
     for got, d in zip(out, frames):
         s = int(pcnn.stimulus(d, p)[1, 1])
         want = p.never if s == 0 or s < p.theta(p.n_iter - 1) else max(0, p.theta0 - s)

@@ -1,4 +1,5 @@
-"""Every top-level design elaborates and converts to Verilog (as Amaranth's example tests do)."""
+"""Every top-level design elaborates and converts to Verilog (as Amaranth's example tests do).
+The full-size PCNN engine is converted by the co-simulation tests."""
 
 import pytest
 
@@ -7,12 +8,8 @@ from hw.tops import TOPS, make_top, verilog_of
 
 
 @pytest.mark.parametrize("name", list(TOPS))
-@pytest.mark.parametrize("size", [(12, 9), (176, 144)])
-def test_top_converts(name, size):
-    if name != "neuron" and size == (176, 144):
-        pytest.skip("full size is converted by the co-simulation tests")
-    p = DEFAULT.replace(width=size[0], height=size[1])
-    v = verilog_of(name, p)
+def test_top_converts(name):
+    v = verilog_of(name, DEFAULT.replace(width=12, height=9))
     assert f"module {name}(" in v
 
 
