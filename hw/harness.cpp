@@ -31,7 +31,12 @@
 #define SUMMARY_PAYLOAD summary___05Fpayload
 #if VM_TRACE_FST
 #include "verilated_fst_c.h"
+using Tracer = VerilatedFstC;
+#elif VM_TRACE_VCD
+#include "verilated_vcd_c.h"
+using Tracer = VerilatedVcdC;
 #endif
+#define TRACING (VM_TRACE_FST || VM_TRACE_VCD)
 
 namespace {
 
@@ -108,11 +113,11 @@ int main(int argc, char** argv) {
     auto ctx = std::make_unique<VerilatedContext>();
     ctx->commandArgs(1, argv);
     auto top = std::make_unique<Vtop>(ctx.get());
-#if VM_TRACE_FST
-    std::unique_ptr<VerilatedFstC> tfp;
+#if TRACING
+    std::unique_ptr<Tracer> tfp;
     if (trace) {
         ctx->traceEverOn(true);
-        tfp = std::make_unique<VerilatedFstC>();
+        tfp = std::make_unique<Tracer>();
         top->trace(tfp.get(), 99);
         tfp->open(trace);
     }
@@ -166,12 +171,12 @@ int main(int argc, char** argv) {
         }
         top->clk = 1;
         top->eval();
-#if VM_TRACE_FST
+#if TRACING
         if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 1);
 #endif
         top->clk = 0;
         top->eval();
-#if VM_TRACE_FST
+#if TRACING
         if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 2);
 #endif
         if (in_fire) {
@@ -180,7 +185,7 @@ int main(int argc, char** argv) {
         }
         cycle++;
     }
-#if VM_TRACE_FST
+#if TRACING
     if (tfp) tfp->close();
 #endif
     top->final();

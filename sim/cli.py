@@ -84,7 +84,12 @@ def cmd_sim(args):
     frames, source = _load_frames(args, params)
     print(f"frames: {len(frames)} from {source}")
     try:
-        host = Host(args.simulator, params, trace=args.waves is not None)
+        trace = None
+        if args.waves is not None:
+            trace = "vcd" if str(args.waves).endswith(".vcd") else "fst"
+            if args.simulator == "amaranth" and trace != "vcd":
+                raise UsageError("the Amaranth simulator writes VCD: give --waves FILE.vcd")
+        host = Host(args.simulator, params, trace=trace)
         rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
                        waves=args.waves)
     except FrameError as e:
@@ -166,8 +171,8 @@ def build_parser():
     _geometry(p)
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--images", default=None, help="write PNGs of depth and segments here")
-    p.add_argument("--waves", default=None, help="dump a waveform (FST for verilator, VCD for "
-                   "amaranth)")
+    p.add_argument("--waves", default=None, help="dump a waveform of the run: FILE.fst (Verilator) "
+                   "or FILE.vcd (Verilator or Amaranth)")
     p.add_argument("--in-gap", type=float, default=0.0, help="probability of an input gap "
                    "per cycle (default 0)")
     p.add_argument("--out-stall", type=float, default=0.0, help="probability of output "

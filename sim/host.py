@@ -155,11 +155,11 @@ class Host:
     simulator : "verilator" | "amaranth"
     params : PcnnParams
     log : callable for progress lines, or None
-    trace : build the Verilator model with FST tracing (for ``waves``)
+    trace : None, "fst" or "vcd": build the Verilator model with tracing (for ``waves``)
     """
 
     def __init__(self, simulator="verilator", params: PcnnParams = DEFAULT, *, log=print,
-                 trace=False):
+                 trace=None):
         if simulator not in SIMULATORS:
             raise ValueError(f"unknown simulator {simulator!r}; choose from "
                              f"{', '.join(SIMULATORS)}")

@@ -1,0 +1,74 @@
+"""The command line: exit codes, one-line errors, the JSON fields of DESIGN.md 7."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from golden.pcnn import FrameError
+from golden.params import DEFAULT
+from sim.cli import main
+from sim.host import Host
+
+SMALL = ["--width", "24", "--height", "16"]
+
+
+def test_sim_writes_the_json_fields(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    img = tmp_path / "img"
+    rc = main(["sim", "--frames", "2", *SMALL, "--json", str(out), "--images", str(img),
+               "--in-gap", "0.2", "--out-stall", "0.3"])
+    assert rc == 0
+    j = json.loads(out.read_text())
+    for key in ("frames", "mismatches", "mismatches_by_stage", "cycles_per_frame", "sweeps",
+                "simulator", "sim_seconds", "sim_frames_per_s"):
+        assert key in j
+    assert j["frames"] == 2 and j["mismatches"] == 0 and j["simulator"] == "verilator"
+    assert set(j["cycles_per_frame"]) == {"pcnn", "total"}
+    assert len(list(img.glob("*.png"))) == 2
+    assert "RESULT: bit-exact" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("kind", ["fst", "vcd"])
+def test_sim_waves(tmp_path, kind):
+    waves = tmp_path / f"w.{kind}"
+    assert main(["sim", "--frames", "1", *SMALL, "--waves", str(waves)]) == 0
+    assert waves.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sim", "--clip", "/nonexistent/clip.npz"], "no such clip"),
+    (["sim", "--stages", "pcnn,detection"], "not built yet"),
+    (["sim", "--frames", "0"], "--frames"),
+    (["synth", "--top", "nope"], "unknown top"),
+    (["synth", "--device", "XC7A35T"], "unknown device"),
+    (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),
+])
+def test_bad_usage_is_one_line_and_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_clip_of_the_wrong_size(tmp_path, capsys):
+    folder = tmp_path / "pngs"
+    folder.mkdir()
+    for k in range(2):
+        Image.fromarray(np.full((10, 20), 1500, dtype=np.uint16)).save(folder / f"{k}.png")
+    assert main(["sim", "--clip", str(folder)]) == 2
+    assert "configured for 176x144" in capsys.readouterr().err
+
+
+def test_verilog(tmp_path):
+    assert main(["verilog", "--out", str(tmp_path), "--top", "pcnn", "--width", "12",
+                 "--height", "9"]) == 0
+    assert "module pcnn(" in (tmp_path / "pcnn.v").read_text()
+
+
+def test_host_rejects_bad_frames():
+    host = Host("amaranth", DEFAULT.replace(width=8, height=6))
+    with pytest.raises(FrameError, match="NaN"):
+        host.run([np.full((6, 8), np.nan)])
+    with pytest.raises(FrameError, match="shape"):
+        host.run([np.zeros((8, 6), dtype=np.uint16)])
