@@ -300,18 +300,21 @@ def relax(s, params=DEFAULT):
     return t.astype(np.int32), lab.astype(np.int32), sweeps, converged
 
 
-def sweep_cycles(params=DEFAULT):
-    """Clock cycles of one sweep pass without stalls: every pixel, plus the window's lag (the
-    neuron's last stage runs ``width + 9`` pixels behind the fetch: 3 cycles of frame-store read
-    latency, ``width + 1`` pixels of window, 5 pipeline stages before the neuron's last)."""
-    return params.pixels + params.width + 9
+def sweep_cycles(params=DEFAULT, *, ingest=False):
+    """Clock cycles of one sweep pass without stalls. The engine updates a pixel pair per cycle
+    and its last stage runs ``width/2 + 9`` pairs behind the fetch (3 cycles of frame-store read
+    latency, ``width/2 + 1`` pairs of window, 5 pipeline stages before the last); the first sweep
+    takes its pixels from the input, one per cycle."""
+    lag = params.width // 2 + 9
+    return (params.pixels if ingest else params.pixels // 2) + lag
 
 
 def frame_cycles(sweeps, params=DEFAULT):
     """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps, one cycle
-    between passes to decide, and the output pass (one pixel a cycle plus 6 cycles through the
+    after each to decide, and the output pass (one pixel a cycle plus 6 cycles through the
     store's read pipeline and the output FIFO, until the last pixel has been taken)."""
-    return sweeps * (sweep_cycles(params) + 1) + params.pixels + 6
+    return (sweep_cycles(params, ingest=True) + 1 + (sweeps - 1) * (sweep_cycles(params) + 1)
+            + params.pixels + 6)
 
 
 @dataclass

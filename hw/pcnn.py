@@ -5,12 +5,12 @@ the network's firing times through the equivalent circuit::
 
     T_i = min(t0_i, max(t1_i, min over similar neighbours j of T_j))
 
-one neuron update per clock, in raster sweeps that alternate forward and backward and update in
+two neuron updates per clock, in raster sweeps that alternate forward and backward and update in
 place; the same sweeps relax segment labels to the smallest pixel index of each segment.
 """
 
-from amaranth.hdl import Cat, Module, Mux, Signal
-from amaranth.lib import stream, wiring
+from amaranth.hdl import Cat, Const, Module, Mux, Signal
+from amaranth.lib import data, stream, wiring
 from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
@@ -46,21 +46,21 @@ def stimulus_of(depth, params):
     return Mux(depth == 0, 0, Mux(s < 1, 1, s))
 
 
-class Neuron(wiring.Component):
-    """The update datapath of one neuron, pipelined: new firing time and label from the 3x3
-    window, one centre per enabled cycle.
 
-    For the centre presented at stage 1 the results appear at ``out`` five enabled cycles later
-    (stage 6), computed as ``golden.pcnn`` does::
+class Neuron(wiring.Component):
+    """One neuron's update datapath up to its left neighbour, pipelined (5 stages).
+
+    From a centre's 3x3 window it reduces everything but the left neighbour, as ``golden.pcnn``
+    defines the update::
 
         T = min(t0, max(t1, min over similar neighbours j of T_j))
         L = min(L, min over linked neighbours j of L_j)     (linked: similar, same T, fired)
 
-    The left neighbour is the previous centre, whose new values only exist one cycle before; so
-    stages 1-5 reduce the other seven neighbours to ``H = min(t0, max(t1, m7))`` and a label
-    minimum (at most two comparator levels a stage), and stage 6 only applies the left
-    neighbour: ``T = min(H, max(t1, T_left))`` (when similar) and one label comparison. That loop
-    is the engine's only feedback path.
+    to ``h = min(t0, max(t1, m7))`` (``m7``: the minimum over the seven other neighbours) and
+    ``b`` (the label minimum of the centre and the seven), in trees of at most two comparator
+    levels a stage; ``t0``/``t1`` come from a table of the threshold ramp. The left neighbour's new
+    value only exists one cycle before the result is due, so :class:`PcnnEngine` applies it in its
+    last stage: ``T = min(h, max(t1, T_left))`` and one label comparison when similar.
 
     Parameters
     ----------
@@ -71,36 +71,31 @@ class Neuron(wiring.Component):
     en : In(1)
         Clock enable of the whole pipeline.
     valid : In(1)
-        Stage 1 holds a real centre (else a bubble: nothing is written, nothing counts).
+        Stage 1 holds a real centre.
     centre : In(pcnn_word_layout(params))
-        The centre's old word (stage 1).
+        The centre's old word.
     nb : In(pcnn_word_layout(params)).array(8)
-        The neighbours (order of ``golden.pcnn._DIRS``: row above left to right, left, right, row
-        below left to right) as the sweep sees them: new values behind, old ones ahead. Only the
-        stimulus of the left one (index 3) is used; its new values come from ``prev``.
+        The neighbours in the order of ``golden.pcnn._DIRS`` (row above left to right, left,
+        right, row below left to right), as the sweep sees them: new values behind, old ones
+        ahead. Only the stimulus of the left one (index 3) is used.
     present : In(8)
         Which neighbours lie inside the frame.
-    out_valid : Out(1)
-        Stage 6 holds a real centre.
-    out : Out(pcnn_word_layout(params))
-        Stage 6: the centre's stimulus with its new firing time and label.
-    changed_t, changed_l : Out(1)
-        Stage 6: the new firing time / label differ from the old ones.
-    prev : Out(pcnn_word_layout(params))
-        The previous stage-6 result (registered): the left neighbour of the current one, and the
-        source of the engine's row-above line buffer.
+    out_valid, out_centre, h, t1, b, sim_left : Out
+        Five enabled cycles later: the centre's valid bit and old word, ``h``, ``t1``, ``b`` and
+        whether the left neighbour is similar.
     """
 
-    STAGES = 6
+    LATENCY = 5
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
         word = pcnn_word_layout(params)
+        tb, lb = params.t_bits, params.seg_bits
         super().__init__({
             "en": In(1), "valid": In(1), "centre": In(word), "nb": In(word).array(8),
             "present": In(8),
-            "out_valid": Out(1), "out": Out(word), "changed_t": Out(1), "changed_l": Out(1),
-            "prev": Out(word),
+            "out_valid": Out(1), "out_centre": Out(word), "h": Out(tb), "t1": Out(tb),
+            "b": Out(lb), "sim_left": Out(1),
         })
 
     @property
@@ -125,27 +120,6 @@ class Neuron(wiring.Component):
                 m.d.sync += r.eq(value)
             return r
 
-        # Stage 1: similarity and link tests, masked candidates for the seven neighbours.
-        c = self.centre
-        fired = c.t != never
-        sim = []
-        for j in range(8):
-            s_j = self.nb[j].s
-            diff = Mux(c.s > s_j, c.s - s_j, s_j - c.s)
-            sim.append(self.present[j] & (c.s != 0) & (s_j != 0) & (diff <= p.tau))
-        m.d.comb += [ramp_rd.addr.eq(c.s), ramp_rd.en.eq(self.en)]
-        ct, cl = [], []
-        for j in (0, 1, 2, 4, 5, 6, 7):
-            nbj = self.nb[j]
-            ct.append(stage(f"ct{j}", tb, Mux(sim[j], nbj.t, never)))
-            cl.append(stage(f"cl{j}", lb,
-                            Mux(sim[j] & fired & (nbj.t == c.t), nbj.lab, lmax)))
-        v2 = stage("v2", 1, self.valid)
-        c2 = stage("c2", word, c)
-        sim_left2 = stage("sim_left2", 1, sim[3])
-
-        # Stages 2-5: the minima over the seven neighbours as trees of at most two comparator
-        # levels a stage, then H = min(t0, max(t1, m7)).
         def carry(name, shape, value, n):
             for k in range(n):
                 value = stage(f"{name}_{k}", shape, value)
@@ -160,56 +134,38 @@ class Neuron(wiring.Component):
                 out.append(stage(f"{name}{len(values) - 1}", width, values[-1]))
             return out
 
+        # Stage 1: similarity and link tests, masked candidates for the seven neighbours.
+        c = self.centre
+        fired = c.t != never
+        sim = []
+        for j in range(8):
+            s_j = self.nb[j].s
+            diff = Mux(c.s > s_j, c.s - s_j, s_j - c.s)
+            sim.append(self.present[j] & (c.s != 0) & (s_j != 0) & (diff <= p.tau))
+        m.d.comb += [ramp_rd.addr.eq(c.s), ramp_rd.en.eq(self.en)]
+        ct, cl = [], []
+        for j in (0, 1, 2, 4, 5, 6, 7):
+            nbj = self.nb[j]
+            ct.append(stage(f"ct{j}", tb, Mux(sim[j], nbj.t, never)))
+            cl.append(stage(f"cl{j}", lb, Mux(sim[j] & fired & (nbj.t == c.t), nbj.lab, lmax)))
+        c2 = stage("c2", word, c)
+
+        # Stages 2-4: the minima; stage 5: h.
         ramp2 = stage("ramp2", ramp_layout(p), ramp_rd.data)
-        ct, cl = halve(ct, tb, "t2_"), halve(cl + [c2.lab], lb, "l2_")       # stage 2
-        ct, cl = halve(ct, tb, "t3_"), halve(cl, lb, "l3_")                  # stage 3
-        (m7,), (b4,) = halve(ct, tb, "t4_"), halve(cl, lb, "l4_")            # stage 4
+        ct, cl = halve(ct, tb, "t2_"), halve(cl + [c2.lab], lb, "l2_")
+        ct, cl = halve(ct, tb, "t3_"), halve(cl, lb, "l3_")
+        (m7,), (b4,) = halve(ct, tb, "t4_"), halve(cl, lb, "l4_")
         ramp4 = carry("ramp", ramp_layout(p), ramp2, 2)
-        t0, t1 = ramp4.t0, ramp4.t1
-        up = Mux(t1 > m7, t1, m7)
-        h4 = stage("h5", tb, Mux(t0 < up, t0, up))                           # stage 5
-        lo4 = stage("lo5", tb, t1)
-        b4 = stage("b5", lb, b4)
-        v4 = carry("v", 1, v2, 4)
-        c4 = carry("c", word, c2, 4)
-        sim_left4 = carry("sim_left", 1, sim_left2, 4)
-
-        # Stage 6: the left neighbour (the previous result), a clamp and one comparison.
-        prev = Signal(word)
-        t_new = Signal(tb)
-        lab_new = Signal(lb)
-        # (Selecting h4 outright when the left neighbour is not similar also keeps a 4-state
-        # simulator from seeing an unknown ``prev`` through the comparisons.)
-        clamp_lo = Mux(lo4 > prev.t, lo4, prev.t)
-        m.d.comb += t_new.eq(Mux(sim_left4 & (clamp_lo < h4), clamp_lo, h4))
-        link_left = sim_left4 & (c4.t != never) & (prev.t == c4.t)
-        m.d.comb += lab_new.eq(Mux(link_left & (prev.lab < b4), prev.lab, b4))
+        up = Mux(ramp4.t1 > m7, ramp4.t1, m7)
         m.d.comb += [
-            self.out_valid.eq(v4),
-            self.out.s.eq(c4.s), self.out.t.eq(t_new), self.out.lab.eq(lab_new),
-            self.changed_t.eq(t_new != c4.t),
-            self.changed_l.eq(lab_new != c4.lab),
-            self.prev.eq(prev),
+            self.h.eq(stage("h5", tb, Mux(ramp4.t0 < up, ramp4.t0, up))),
+            self.t1.eq(stage("t1_5", tb, ramp4.t1)),
+            self.b.eq(stage("b5", lb, b4)),
+            self.out_valid.eq(carry("v", 1, self.valid, 5)),
+            self.out_centre.eq(carry("c", word, c2, 4)),
+            self.sim_left.eq(carry("sim_left", 1, sim[3], 5)),
         ]
-        with m.If(self.en & v4):
-            m.d.sync += prev.eq(self.out)
         return m
-
-
-def _min_tree(m, values, width, name):
-    level = 0
-    while len(values) > 1:
-        nxt = []
-        for k in range(0, len(values) - 1, 2):
-            a, b = values[k], values[k + 1]
-            s = Signal(width, name=f"{name}{level}_{k}")
-            m.d.comb += s.eq(Mux(a < b, a, b))
-            nxt.append(s)
-        if len(values) % 2:
-            nxt.append(values[-1])
-        values = nxt
-        level += 1
-    return values[0]
 
 
 class DelayLine(wiring.Component):
@@ -341,20 +297,26 @@ class PcnnEngine(wiring.Component):
     smallest raster index in the segment, ``params.no_segment`` where the neuron never fired),
     then one summary.
 
+    The frame store holds pixel pairs, and the sweeps update one pair per clock: two
+    :class:`Neuron` datapaths, the second pixel's left neighbour being the first one's new value
+    of the same cycle. The order of the updates is the raster order of ``golden.pcnn.relax``, so
+    pairs change the speed, not the result.
+
     How a frame is processed:
 
-    1. *Ingest + sweep 1.* Pixels are converted to stimuli and written to the frame store while a
-       forward relaxation sweep runs ``width + 9`` pixels behind the input.
-    2. *Sweeps.* Backward and forward sweeps alternate. Each updates every pixel's firing time and
-       label in place from its 3x3 window (new values behind, old values ahead; see
-       :class:`Neuron`), one pixel per cycle. Labels only count after a sweep left every firing
-       time unchanged (until then each sweep restarts them from the pixel index). The engine
-       stops after a sweep that changed nothing, or after ``params.max_sweeps`` (``converged``
-       = 0).
+    1. *Ingest + sweep 1.* Pixels (one per cycle) are converted to stimuli and written to the
+       frame store while a forward relaxation sweep runs ``width/2 + 9`` pairs behind the input.
+    2. *Sweeps.* Backward and forward sweeps alternate (a backward sweep is a forward one on the
+       frame turned by 180 degrees: pairs in reverse order, the two pixels of a pair swapped).
+       Each updates every pixel's firing time and label in place from its 3x3 window (new values
+       behind, old values ahead). Labels only count after a sweep left every firing time
+       unchanged (until then each sweep restarts them from the pixel index). The engine stops
+       after a sweep that changed nothing, or after ``params.max_sweeps`` (``converged`` = 0).
     3. *Output.* One pixel per cycle from the frame store through an output FIFO, then the
        summary.
 
-    Cycle counts are those of ``golden.pcnn.frame_cycles`` plus the stall cycles.
+    Busy cycles per frame are ``golden.pcnn.frame_cycles(sweeps)``; the summary's ``cycles``
+    adds the stall cycles, which ``stalls`` counts.
 
     Bad framing (see ``golden.pcnn.split_stream``): beats before a ``first`` are dropped and
     counted; ``last`` before the final pixel, or a ``first`` inside a frame, ends the frame as
@@ -364,15 +326,15 @@ class PcnnEngine(wiring.Component):
     Parameters
     ----------
     params : PcnnParams
-        The engine needs ``width >= 7`` (the row above must be final before the window
-        reaches it).
+        The engine needs an even ``width`` of at least 14 (the row above must be final before
+        the window reaches it).
 
     Members
     -------
     i : In(stream.Signature(depth_in_layout))
         Depth pixels, through a 4-entry input FIFO (``ready`` does not depend on ``valid``).
     o : Out(stream.Signature(pcnn_out_layout(params)))
-        Results, raster order, with ``first``/``last``, from an 8-entry FIFO. Full backpressure.
+        Results, raster order, with ``first``/``last``, from an 8-pair FIFO. Full backpressure.
     summary : Out(stream.Signature(pcnn_summary_layout))
         One per frame, valid once its last result pixel has been taken. The engine takes the next
         frame while a summary waits, and stalls only when a second one would overwrite it.
@@ -380,10 +342,11 @@ class PcnnEngine(wiring.Component):
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
-        if params.width < Neuron.STAGES + 1:
+        need = 2 * (Neuron.LATENCY + 2)
+        if params.width % 2 or params.width < need:
             self._MustUse__silence = True
-            raise ValueError(f"the engine needs a frame width of at least {Neuron.STAGES + 1}, "
-                             f"not {params.width}")
+            raise ValueError(f"the engine needs an even frame width of at least {need}, not "
+                             f"{params.width}")
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(pcnn_out_layout(params))),
@@ -398,22 +361,28 @@ class PcnnEngine(wiring.Component):
         m = Module()
         p = self._params
         W, H, P = p.width, p.height, p.pixels
+        Wp, Pp = W // 2, P // 2
         word = pcnn_word_layout(p)
-        out_layout = pcnn_out_layout(p)
+        pair = data.ArrayLayout(word, 2)
+        res_layout = data.StructLayout({"t": p.t_bits, "seg": p.seg_bits})
+        res_pair = data.ArrayLayout(res_layout, 2)
         never = p.never
         LF = BankedStore.LATENCY
-        K = Neuron.STAGES - 1
-        a_start = W + 1 + LF                 # step at which the stage-1 centre is pixel 0
-        last_step = P - 1 + a_start + K      # step at which the last stage holds pixel P-1
+        K = Neuron.LATENCY
+        a_start = Wp + 1 + LF                # step at which the stage-1 centre is pair 0
+        last_step = Pp - 1 + a_start + K     # step at which the last stage holds the last pair
 
-        m.submodules.store = store = BankedStore(word, P)
+        m.submodules.store = store = BankedStore(pair, Pp)
         m.submodules.fin = fin = SyncFIFOBuffered(width=depth_in_layout.size, depth=4)
-        m.submodules.fout = fout = SyncFIFOBuffered(width=out_layout.size, depth=8)
-        m.submodules.neuron = nrn = Neuron(p)
+        m.submodules.fout = fout = SyncFIFOBuffered(width=res_pair.size, depth=8)
+        m.submodules.nrn0 = nrn0 = Neuron(p)
+        m.submodules.nrn1 = nrn1 = Neuron(p)
         t0s, _ = first_times(list(range(256)), p)
-        m.submodules.ramp_in = ramp_mem = Memory(shape=p.t_bits, depth=256,
-                                                 init=[int(a) for a in t0s])
-        ramp_in = ramp_mem.read_port()
+        ramp_ports = []
+        for k in range(2):
+            mem = Memory(shape=p.t_bits, depth=256, init=[int(a) for a in t0s])
+            m.submodules[f"ramp_in{k}"] = mem
+            ramp_ports.append(mem.read_port())
 
         # ---- control state
         fwd = Signal(init=1)
@@ -423,26 +392,31 @@ class PcnnEngine(wiring.Component):
         sweeps = Signal(8)
         conv = Signal()
         step = Signal(range(last_step + 2))
-        fa = Signal(range(P))            # real address of the pixel fetched this step
-        fa1 = Signal(range(P))
-        fa2 = Signal(range(P))
-        fa3 = Signal(range(P))           # ... of the pixel in `src`
-        ax = Signal(range(W))            # virtual coordinates of the stage-1 centre
+        fa = Signal(range(Pp))           # real pair address fetched this step
+        fa1 = Signal(range(Pp))
+        fa2 = Signal(range(Pp))
+        fa3 = Signal(range(Pp))          # ... of the pair in `src`
+        ax = Signal(range(Wp))           # virtual pair column / row of the stage-1 centre
         ay = Signal(range(H + 1))
-        ca = Signal(range(P))            # real address of the last stage's centre
+        ca = Signal(range(Pp))           # real pair address of the last stage's centre
         started = Signal()
         ended = Signal()
         short = Signal()
         long_ = Signal()
+        lane = Signal()                  # ingest: the next pixel is the pair's second
+        hold_s = Signal(8)               # ingest: the pair's first stimulus
         dropped = Signal(16)
         cycles = Signal(32)
         stalls = Signal(32)
         sum_valid = Signal()
         sum_data = Signal(pcnn_summary_layout)
-        oa = Signal(range(P + 1))        # next address to read in the output pass
-        more = Signal()                  # oa != P
+        oa = Signal(range(Pp + 1))       # next pair to read in the output pass
+        more = Signal()                  # oa != Pp
         ov = Signal(LF)                  # output reads in flight, one bit per pipeline stage
-        oaddr = [Signal(range(P), name=f"oaddr{k}") for k in range(LF)]
+        olane = Signal()                 # output: sending the pair's second pixel
+        ofirst = Signal(init=1)
+        olast = Signal()
+        opix = Signal(range(P + 1))
 
         adv = Signal()
         ingest = Signal()
@@ -453,102 +427,156 @@ class PcnnEngine(wiring.Component):
         m.d.comb += [
             fin.w_data.eq(self.i.payload), fin.w_en.eq(self.i.valid),
             self.i.ready.eq(fin.w_rdy),
-            self.o.valid.eq(fout.r_rdy), self.o.payload.eq(fout.r_data),
-            fout.r_en.eq(self.o.ready),
             self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data),
         ]
         with m.If(self.summary.valid & self.summary.ready):
             m.d.sync += sum_valid.eq(0)
 
-        # ---- ingest conversion: three stages, like the frame store's read latency
-        # Control flags are registers, set one step ahead from the counters, so no counter
-        # comparison sits in front of the pipeline's enable.
-        fetch_on = Signal(init=1)        # step < P
-        final_fetch = Signal()           # step == P - 1
-        a_on = Signal()                  # the stage-1 centre is a pixel: a_start <= step < +P
+        # ---- output serialiser: pairs from the FIFO, one pixel per beat
+        opair = res_pair(fout.r_data)
+        cur = Mux(olane, opair[1].as_value(), opair[0].as_value())
+        cur = res_layout(cur)
+        m.d.comb += [
+            self.o.valid.eq(fout.r_rdy),
+            self.o.p.t.eq(cur.t), self.o.p.seg.eq(cur.seg),
+            self.o.p.first.eq(ofirst), self.o.p.last.eq(olast),
+            fout.r_en.eq(self.o.valid & self.o.ready & olane),
+        ]
+        with m.If(self.o.valid & self.o.ready):
+            m.d.sync += [olane.eq(~olane), ofirst.eq(0), olast.eq(opix == P - 2),
+                         opix.eq(opix + 1)]
+
+        # ---- control flags: registers set one step ahead from the counters
+        fetch_on = Signal(init=1)        # step < Pp
+        final_fetch = Signal(init=Pp == 1)   # step == Pp - 1
+        a_on = Signal()                  # a_start <= step < a_start + Pp
         at_last = Signal()               # step == last_step
         with m.If(adv):
-            m.d.sync += [final_fetch.eq(step == P - 2), at_last.eq(step == last_step - 1)]
-            with m.If(step == P - 1):
+            m.d.sync += [final_fetch.eq(step == Pp - 2), at_last.eq(step == last_step - 1)]
+            with m.If(step == Pp - 1):
                 m.d.sync += fetch_on.eq(0)
             with m.If(step == a_start - 1):
                 m.d.sync += a_on.eq(1)
-            with m.If(step == a_start + P - 1):
+            with m.If(step == a_start + Pp - 1):
                 m.d.sync += a_on.eq(0)
+
+        # ---- ingest conversion, three stages like the frame store's read latency
         fill = ended | (started & fin.r_rdy & head.first)
         in_depth = Mux(fill, 0, head.depth)
-        in_s1 = Signal(8)
-        in_s2 = Signal(8)
-        in_t2 = Signal(p.t_bits)
-        in3 = Signal(word)
-        m.d.comb += [ramp_in.addr.eq(stimulus_of(in_depth, p)), ramp_in.en.eq(adv)]
+        pix_s = stimulus_of(in_depth, p)
+        in_s1 = Signal(16)
+        in_s2 = Signal(16)
+        in_t2 = Signal(2 * p.t_bits)
+        in3 = Signal(pair)
+        m.d.comb += [
+            ramp_ports[0].addr.eq(hold_s), ramp_ports[1].addr.eq(pix_s),
+            ramp_ports[0].en.eq(adv), ramp_ports[1].en.eq(adv),
+        ]
         with m.If(adv):
             m.d.sync += [
-                in_s1.eq(stimulus_of(in_depth, p)),
-                in_s2.eq(in_s1), in_t2.eq(ramp_in.data),
-                in3.s.eq(in_s2), in3.t.eq(in_t2),
+                in_s1.eq(Cat(hold_s, pix_s)),
+                in_s2.eq(in_s1), in_t2.eq(Cat(ramp_ports[0].data, ramp_ports[1].data)),
+                in3[0].s.eq(in_s2[:8]), in3[1].s.eq(in_s2[8:]),
+                in3[0].t.eq(in_t2[:p.t_bits]), in3[1].t.eq(in_t2[p.t_bits:]),
                 fa1.eq(fa), fa2.eq(fa1), fa3.eq(fa2),
             ]
 
-        # ---- the window source: the word of pixel (step - 3), with labels restarted from the
-        # pixel index when the previous sweep changed a firing time
-        src = Signal(word)
-        m.d.comb += [
-            src.s.eq(Mux(ingest, in3.s, store.r_data.s)),
-            src.t.eq(Mux(ingest, in3.t, store.r_data.t)),
-            src.lab.eq(Mux(ingest | ~labels_valid, fa3, store.r_data.lab)),
-        ]
+        # ---- the window source: the pair fetched three steps ago, in virtual lane order, with
+        # labels restarted from the pixel index when the previous sweep changed a firing time
+        stored = store.r_data
+        real_addr = [Cat(Const(0, 1), fa3), Cat(Const(1, 1), fa3)]
+        src = Signal(pair)
+        for v in range(2):
+            r = Mux(fwd, stored[v].as_value(), stored[1 - v].as_value())
+            r = word(r)
+            addr = Mux(fwd, real_addr[v], real_addr[1 - v])
+            m.d.comb += [
+                src[v].s.eq(Mux(ingest, in3[v].s, r.s)),
+                src[v].t.eq(Mux(ingest, in3[v].t, r.t)),
+                src[v].lab.eq(Mux(ingest | ~labels_valid, addr, r.lab)),
+            ]
 
-        # ---- window taps for the stage-1 centre a: old words of a+W+1 .. a-1, new words of
-        # a-W-1 .. a-W+1 (from the neuron's results)
+        # ---- window taps for the stage-1 centre pair a: old pairs a+Wp+1 .. a-1, new pairs
+        # a-Wp-1 .. a-Wp+1 (from the results)
         def reg(value, name):
-            r = Signal(word, name=name)
+            r = Signal(pair, name=name)
             with m.If(adv):
                 m.d.sync += r.eq(value)
             return r
 
         def delay(value, n, name):
-            dl = DelayLine(word, n)
+            dl = DelayLine(pair, n)
             m.submodules[name] = dl
             m.d.comb += [dl.en.eq(adv), dl.i.eq(value)]
             return dl.o
 
-        o_wp1 = src                                  # a + W + 1
-        o_w = reg(o_wp1, "o_w")                      # a + W
-        o_wm1 = reg(o_w, "o_wm1")                    # a + W - 1
-        o_p1 = delay(o_wm1, W - 2, "old_line")       # a + 1
+        prev = Signal(pair)                          # the last stage's previous result
+        o_wp1 = src                                  # a + Wp + 1
+        o_w = reg(o_wp1, "o_w")                      # a + Wp
+        o_wm1 = reg(o_w, "o_wm1")                    # a + Wp - 1
+        o_p1 = delay(o_wm1, Wp - 2, "old_line")      # a + 1
         o_0 = reg(o_p1, "o_0")                       # a
-        o_m1 = reg(o_0, "o_m1")                      # a - 1 (its stimulus only)
-        n_wm1 = delay(nrn.prev, W - K - 2, "new_line")   # a - W + 1
-        n_w = reg(n_wm1, "n_w")                      # a - W
-        n_wp1 = reg(n_w, "n_wp1")                    # a - W - 1
+        o_m1 = reg(o_0, "o_m1")                      # a - 1 (the stimulus of its second pixel)
+        n_wm1 = delay(prev, Wp - K - 2, "new_line")  # a - Wp + 1
+        n_w = reg(n_wm1, "n_w")                      # a - Wp
+        n_wp1 = reg(n_w, "n_wp1")                    # a - Wp - 1
 
-        left, right = Signal(), Signal(init=1)
-        top, bottom = Signal(), Signal(init=1)
-        present = [top & left, top, top & right, left, right, bottom & left, bottom,
-                   bottom & right]
-        m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(o_0)]
-        for j, tap in enumerate([n_wp1, n_w, n_wm1, o_m1, o_p1, o_wm1, o_w, o_wp1]):
-            m.d.comb += [nrn.nb[j].eq(tap), nrn.present[j].eq(present[j])]
-        m.d.comb += [
-            store.w_addr.eq(ca), store.w_data.eq(nrn.out), store.w_en.eq(adv & nrn.out_valid),
+        left, right = Signal(), Signal(init=Wp > 1)
+        top, bottom = Signal(), Signal(init=H > 1)
+        one = Const(1, 1)
+        lanes = [
+            (nrn0, o_0[0],
+             [n_wp1[1], n_w[0], n_w[1], o_m1[1], o_0[1], o_wm1[1], o_w[0], o_w[1]],
+             [top & left, top, top, left, one, bottom & left, bottom, bottom]),
+            (nrn1, o_0[1],
+             [n_w[0], n_w[1], n_wm1[0], o_0[0], o_p1[0], o_w[0], o_w[1], o_wp1[0]],
+             [top, top, top & right, one, right, bottom, bottom, bottom & right]),
         ]
+        for nrn, centre, nbs, present in lanes:
+            m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(centre)]
+            for j in range(8):
+                m.d.comb += [nrn.nb[j].eq(nbs[j]), nrn.present[j].eq(present[j])]
         with m.If(adv & a_on):
-            with m.If(ax == W - 1):
-                m.d.sync += [ax.eq(0), ay.eq(ay + 1), left.eq(0), right.eq(1), top.eq(1),
+            with m.If(ax == Wp - 1):
+                m.d.sync += [ax.eq(0), ay.eq(ay + 1), left.eq(0), right.eq(Wp > 1), top.eq(1),
                              bottom.eq(ay + 1 != H - 1)]
             with m.Else():
-                m.d.sync += [ax.eq(ax + 1), left.eq(1), right.eq(ax + 1 != W - 1)]
+                m.d.sync += [ax.eq(ax + 1), left.eq(1), right.eq(ax + 1 != Wp - 1)]
+
+        # ---- the last stage: the left neighbours. The first pixel's is the previous pair's
+        # second pixel, the second pixel's is the first one's new value of this cycle.
+        def apply_left(nrn, left_t, left_lab):
+            c = nrn.out_centre
+            clamp = Mux(nrn.t1 > left_t, nrn.t1, left_t)
+            t_new = Mux(nrn.sim_left & (clamp < nrn.h), clamp, nrn.h)
+            link = nrn.sim_left & (c.t != never) & (left_t == c.t)
+            lab_new = Mux(link & (left_lab < nrn.b), left_lab, nrn.b)
+            return c, t_new, lab_new
+
+        new = Signal(pair)
+        c0, t0_new, l0_new = apply_left(nrn0, prev[1].t, prev[1].lab)
+        m.d.comb += [new[0].s.eq(c0.s), new[0].t.eq(t0_new), new[0].lab.eq(l0_new)]
+        c1, t1_new, l1_new = apply_left(nrn1, new[0].t, new[0].lab)
+        m.d.comb += [new[1].s.eq(c1.s), new[1].t.eq(t1_new), new[1].lab.eq(l1_new)]
+        out_valid = nrn0.out_valid
+        with m.If(adv & out_valid):
+            m.d.sync += [
+                prev.eq(new),
+                ch_t.eq(ch_t | (t0_new != c0.t) | (t1_new != c1.t)),
+                ch_l.eq(ch_l | (l0_new != c0.lab) | (l1_new != c1.lab)),
+            ]
+        wdata = Signal(pair)
+        m.d.comb += [
+            wdata[0].eq(Mux(fwd, new[0].as_value(), new[1].as_value())),
+            wdata[1].eq(Mux(fwd, new[1].as_value(), new[0].as_value())),
+            store.w_addr.eq(ca), store.w_data.eq(wdata), store.w_en.eq(adv & out_valid),
+        ]
 
         def step_addr(a):
-            return Mux(fwd, Mux(a == P - 1, 0, a + 1), Mux(a == 0, P - 1, a - 1))
+            return Mux(fwd, Mux(a == Pp - 1, 0, a + 1), Mux(a == 0, Pp - 1, a - 1))
 
-        with m.If(adv & nrn.out_valid):
-            m.d.sync += [
-                ch_t.eq(ch_t | nrn.changed_t),
-                ch_l.eq(ch_l | nrn.changed_l),
-                ca.eq(step_addr(ca)),
-            ]
+        with m.If(adv & out_valid):
+            m.d.sync += ca.eq(step_addr(ca))
 
         with m.If(in_frame):
             m.d.sync += cycles.eq(cycles + 1)
@@ -556,43 +584,49 @@ class PcnnEngine(wiring.Component):
                 m.d.sync += stalls.eq(stalls + 1)
 
         def start_sweep(forward):
-            first_addr = Mux(forward, 0, P - 1)
+            first_addr = Mux(forward, 0, Pp - 1)
             m.d.sync += [step.eq(0), fwd.eq(forward), fa.eq(first_addr), ca.eq(first_addr),
-                         ax.eq(0), ay.eq(0), left.eq(0), right.eq(1), top.eq(0), bottom.eq(1),
-                         fetch_on.eq(1), final_fetch.eq(0), a_on.eq(0), at_last.eq(0)]
+                         ax.eq(0), ay.eq(0), left.eq(0), right.eq(Wp > 1), top.eq(0),
+                         bottom.eq(H > 1), fetch_on.eq(1), final_fetch.eq(Pp == 1),
+                         a_on.eq(0), at_last.eq(0)]
 
-        # Default: the frame store's read pipeline follows the sweep.
         m.d.comb += [store.r_addr.eq(fa), store.en.eq(adv)]
 
         with m.FSM(init="INGEST"):
             with m.State("INGEST"):
+                # Sweep 1: the fetch assembles pairs from the input stream, one pixel a cycle.
                 m.d.comb += ingest.eq(1)
                 take = Signal()
                 drop = Signal()
+                have = Signal()      # this cycle's pixel is here (taken, or invalid filling)
                 need = Signal()
                 with m.If(~started):
                     # Waiting for a frame: drop beats until one carries `first`.
                     m.d.comb += [drop.eq(fin.r_rdy & ~head.first),
-                                 take.eq(fin.r_rdy & head.first),
-                                 adv.eq(fin.r_rdy & head.first)]
+                                 take.eq(fin.r_rdy & head.first), have.eq(take)]
                     with m.If(drop & (dropped != 0xFFFF)):
                         m.d.sync += dropped.eq(dropped + 1)
                 with m.Elif(fetch_on & ~fill):
-                    m.d.comb += [take.eq(fin.r_rdy), adv.eq(fin.r_rdy), need.eq(1)]
-                with m.Else():
-                    m.d.comb += adv.eq(1)
+                    m.d.comb += [take.eq(fin.r_rdy), have.eq(fin.r_rdy), need.eq(1)]
+                with m.Elif(fetch_on):
+                    m.d.comb += have.eq(1)
                 m.d.comb += [
+                    adv.eq(Mux(fetch_on, have & lane, 1)),
                     fin.r_en.eq(take | drop),
                     in_frame.eq(started | take),
                     stalled.eq(need & ~fin.r_rdy),
                 ]
+                with m.If(have):
+                    m.d.sync += lane.eq(~lane)
+                    with m.If(~lane):
+                        m.d.sync += hold_s.eq(pix_s)
                 with m.If(take):
                     m.d.sync += started.eq(1)
                     with m.If(head.last):
                         m.d.sync += ended.eq(1)
-                        with m.If(~final_fetch):
+                        with m.If(~(final_fetch & lane)):
                             m.d.sync += short.eq(1)
-                    with m.Elif(final_fetch):
+                    with m.Elif(final_fetch & lane):
                         m.d.sync += long_.eq(1)
                 with m.If(started & fetch_on & ~ended & fin.r_rdy & head.first):
                     # A new frame begins inside this one: close this one as short.
@@ -622,26 +656,22 @@ class PcnnEngine(wiring.Component):
                     start_sweep(~fwd)
                     m.next = "SWEEP"
             with m.State("OUTPUT"):
-                # Reads flow through the store's pipeline into the output FIFO; a read is only
-                # issued when the FIFO has room for it and for those in flight, so the FIFO
+                # Pair reads flow through the store's pipeline into the output FIFO; a read is
+                # only issued when the FIFO has room for it and for those in flight, so the FIFO
                 # never overflows and, once full, never runs dry while reads are pending.
                 inflight = ov[0] + ov[1] + ov[2]
                 issue = more & (fout.level + inflight < 8)
                 m.d.comb += [store.r_addr.eq(oa), store.en.eq(1), in_frame.eq(1)]
-                m.d.sync += [ov.eq(Cat(issue, ov[:-1])), oaddr[0].eq(oa)]
-                m.d.sync += [oaddr[k].eq(oaddr[k - 1]) for k in range(1, LF)]
+                m.d.sync += ov.eq(Cat(issue, ov[:-1]))
                 with m.If(issue):
-                    m.d.sync += [oa.eq(oa + 1), more.eq(oa != P - 1)]
-                r = store.r_data
-                res = Signal(out_layout)
-                m.d.comb += [
-                    res.t.eq(r.t),
-                    res.seg.eq(Mux(r.t == never, p.no_segment, r.lab)),
-                    res.first.eq(oaddr[LF - 1] == 0),
-                    res.last.eq(oaddr[LF - 1] == P - 1),
-                    fout.w_en.eq(ov[LF - 1]),
-                    fout.w_data.eq(res),
-                ]
+                    m.d.sync += [oa.eq(oa + 1), more.eq(oa != Pp - 1)]
+                rp = Signal(res_pair)
+                for v in range(2):
+                    m.d.comb += [
+                        rp[v].t.eq(stored[v].t),
+                        rp[v].seg.eq(Mux(stored[v].t == never, p.no_segment, stored[v].lab)),
+                    ]
+                m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rp)]
                 drained = ~more & (inflight == 0) & (fout.level == 0)
                 m.d.comb += stalled.eq((self.o.valid & ~self.o.ready) | (drained & sum_valid))
                 with m.If(drained & ~sum_valid):
@@ -659,7 +689,8 @@ class PcnnEngine(wiring.Component):
                     sum_data.stalls.eq(stalls),
                     started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
                     cycles.eq(0), stalls.eq(0), sweeps.eq(0), labels_valid.eq(1),
-                    ch_t.eq(0), ch_l.eq(0),
+                    ch_t.eq(0), ch_l.eq(0), lane.eq(0),
+                    olane.eq(0), ofirst.eq(1), olast.eq(0), opix.eq(0),
                 ]
                 start_sweep(1)
                 m.next = "INGEST"

@@ -61,14 +61,14 @@ def test_clip_of_the_wrong_size(tmp_path, capsys):
 
 
 def test_verilog(tmp_path):
-    assert main(["verilog", "--out", str(tmp_path), "--top", "pcnn", "--width", "12",
+    assert main(["verilog", "--out", str(tmp_path), "--top", "pcnn", "--width", "16",
                  "--height", "9"]) == 0
     assert "module pcnn(" in (tmp_path / "pcnn.v").read_text()
 
 
 def test_host_rejects_bad_frames():
-    host = Host("amaranth", DEFAULT.replace(width=8, height=6))
+    host = Host("amaranth", DEFAULT.replace(width=16, height=6))
     with pytest.raises(FrameError, match="NaN"):
-        host.run([np.full((6, 8), np.nan)])
+        host.run([np.full((6, 16), np.nan)])
     with pytest.raises(FrameError, match="shape"):
-        host.run([np.zeros((8, 6), dtype=np.uint16)])
+        host.run([np.zeros((16, 6), dtype=np.uint16)])
