@@ -302,10 +302,10 @@ def relax(s, params=DEFAULT):
 
 def sweep_cycles(params=DEFAULT, *, ingest=False):
     """Clock cycles of one sweep pass without stalls. The engine updates a pixel pair per cycle
-    and its last stage runs ``width/2 + 9`` pairs behind the fetch (3 cycles of frame-store read
-    latency, ``width/2 + 1`` pairs of window, 5 pipeline stages before the last); the first sweep
+    and its last stage runs ``width/2 + 10`` pairs behind the fetch (3 cycles of frame-store read
+    latency, ``width/2 + 1`` pairs of window, 6 pipeline stages before the last); the first sweep
     takes its pixels from the input, one per cycle."""
-    lag = params.width // 2 + 9
+    lag = params.width // 2 + 10
     return (params.pixels if ingest else params.pixels // 2) + lag
 
 

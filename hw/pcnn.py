@@ -305,7 +305,8 @@ class PcnnEngine(wiring.Component):
     How a frame is processed:
 
     1. *Ingest + sweep 1.* Pixels (one per cycle) are converted to stimuli and written to the
-       frame store while a forward relaxation sweep runs ``width/2 + 9`` pairs behind the input.
+       frame store while a forward relaxation sweep runs ``width/2 + 10`` pairs behind the
+       input.
     2. *Sweeps.* Backward and forward sweeps alternate (a backward sweep is a forward one on the
        frame turned by 180 degrees: pairs in reverse order, the two pixels of a pair swapped).
        Each updates every pixel's firing time and label in place from its 3x3 window (new values
@@ -326,7 +327,7 @@ class PcnnEngine(wiring.Component):
     Parameters
     ----------
     params : PcnnParams
-        The engine needs an even ``width`` of at least 14 (the row above must be final before
+        The engine needs an even ``width`` of at least 16 (the row above must be final before
         the window reaches it).
 
     Members
@@ -342,7 +343,7 @@ class PcnnEngine(wiring.Component):
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
-        need = 2 * (Neuron.LATENCY + 2)
+        need = 2 * (Neuron.LATENCY + 3)
         if params.width % 2 or params.width < need:
             self._MustUse__silence = True
             raise ValueError(f"the engine needs an even frame width of at least {need}, not "
@@ -368,7 +369,7 @@ class PcnnEngine(wiring.Component):
         res_pair = data.ArrayLayout(res_layout, 2)
         never = p.never
         LF = BankedStore.LATENCY
-        K = Neuron.LATENCY
+        K = Neuron.LATENCY + 1               # the neuron fronts, then the pair stage
         a_start = Wp + 1 + LF                # step at which the stage-1 centre is pair 0
         last_step = Pp - 1 + a_start + K     # step at which the last stage holds the last pair
 
@@ -543,28 +544,73 @@ class PcnnEngine(wiring.Component):
             with m.Else():
                 m.d.sync += [ax.eq(ax + 1), left.eq(1), right.eq(ax + 1 != Wp - 1)]
 
-        # ---- the last stage: the left neighbours. The first pixel's is the previous pair's
-        # second pixel, the second pixel's is the first one's new value of this cycle.
-        def apply_left(nrn, left_t, left_lab):
-            c = nrn.out_centre
-            clamp = Mux(nrn.t1 > left_t, nrn.t1, left_t)
-            t_new = Mux(nrn.sim_left & (clamp < nrn.h), clamp, nrn.h)
-            link = nrn.sim_left & (c.t != never) & (left_t == c.t)
-            lab_new = Mux(link & (left_lab < nrn.b), left_lab, nrn.b)
-            return c, t_new, lab_new
+        # ---- the last two stages: the left neighbours. The first pixel's is the previous
+        # pair's second pixel (``prev``, one cycle old); the second pixel's is the first one's
+        # new value of the same cycle. The pair stage composes the two updates so that the last
+        # stage is one clamp and one comparison deep from ``prev``, like a single neuron:
+        #   T0 = median(lo0, prev.t, h0)          if the first pixel links left, else h0
+        #   T1 = median(lo1, T0, h1)              if the second links to the first, else h1
+        # with lo = min(t1, h); the composition of two such clamps is a clamp (lo01, hi01), and
+        # the labels reduce to comparisons of prev's label with b0 and b1 plus min(b0, b1).
+        def pstage(name, shape, value):
+            r = Signal(shape, name=name)
+            with m.If(adv):
+                m.d.sync += r.eq(value)
+            return r
 
+        def clip(x, lo, hi):
+            up = Mux(x < lo, lo, x)
+            return Mux(up > hi, hi, up)
+
+        tb, lb = p.t_bits, p.seg_bits
+        lo = [Mux(n.t1 < n.h, n.t1, n.h) for n in (nrn0, nrn1)]
+        v7 = pstage("v7", 1, nrn0.out_valid)
+        c = [pstage(f"c7_{k}", word, n.out_centre) for k, n in enumerate((nrn0, nrn1))]
+        h = [pstage(f"h7_{k}", tb, n.h) for k, n in enumerate((nrn0, nrn1))]
+        lo7 = pstage("lo7_0", tb, lo[0])
+        b = [pstage(f"b7_{k}", lb, n.b) for k, n in enumerate((nrn0, nrn1))]
+        sl = [pstage(f"sl7_{k}", 1, n.sim_left) for k, n in enumerate((nrn0, nrn1))]
+        lo01 = pstage("lo01", tb, clip(lo[0], lo[1], nrn1.h))
+        hi01 = pstage("hi01", tb, clip(nrn0.h, lo[1], nrn1.h))
+        m01 = pstage("m01", lb, Mux(nrn0.b < nrn1.b, nrn0.b, nrn1.b))
+        # Whether T0 will equal the second pixel's old firing time x (its link test), decided
+        # by comparing prev.t with constants only: clip(v, lo, hi) == x iff v <= lo == x, or
+        # v >= hi == x, or v == x strictly inside.
+        x = nrn1.out_centre.t
+        x_lo = pstage("x_lo", 1, x == lo[0])
+        x_hi = pstage("x_hi", 1, x == nrn0.h)
+        x_in = pstage("x_in", 1, (lo[0] < x) & (x < nrn0.h))
+
+        pt, pl = prev[1].t, prev[1].lab
+        t0_new = Mux(sl[0], clip(pt, lo7, h[0]), h[0])
+        t1_new = Mux(sl[1], Mux(sl[0], clip(pt, lo01, hi01), hi01), h[1])
+        link0 = sl[0] & (c[0].t != never) & (pt == c[0].t)
+        take0 = link0 & (pl < b[0])
+        l0_new = Mux(take0, pl, b[0])
+        t0_is_x = Mux(sl[0], (x_lo & (pt <= lo7)) | (x_hi & (pt >= h[0])) | (x_in & (pt == c[1].t)),
+                      h[0] == c[1].t)
+        link1 = sl[1] & (c[1].t != never) & t0_is_x
+        l1_new = Mux(link1, Mux(take0, Mux(pl < b[1], pl, b[1]), m01), b[1])
+        c0, c1 = c
         new = Signal(pair)
-        c0, t0_new, l0_new = apply_left(nrn0, prev[1].t, prev[1].lab)
-        m.d.comb += [new[0].s.eq(c0.s), new[0].t.eq(t0_new), new[0].lab.eq(l0_new)]
-        c1, t1_new, l1_new = apply_left(nrn1, new[0].t, new[0].lab)
-        m.d.comb += [new[1].s.eq(c1.s), new[1].t.eq(t1_new), new[1].lab.eq(l1_new)]
-        out_valid = nrn0.out_valid
+        m.d.comb += [
+            new[0].s.eq(c0.s), new[0].t.eq(t0_new), new[0].lab.eq(l0_new),
+            new[1].s.eq(c1.s), new[1].t.eq(t1_new), new[1].lab.eq(l1_new),
+        ]
+        out_valid = v7
+        # The change flags compare the registered results with the registered old words one
+        # cycle later, off the feedback path; the TURN state adds the last pair's comparison.
+        prev_old = Signal(pair)
+        fresh = Signal()
         with m.If(adv & out_valid):
-            m.d.sync += [
-                prev.eq(new),
-                ch_t.eq(ch_t | (t0_new != c0.t) | (t1_new != c1.t)),
-                ch_l.eq(ch_l | (l0_new != c0.lab) | (l1_new != c1.lab)),
-            ]
+            m.d.sync += [prev.eq(new), prev_old[0].eq(c0), prev_old[1].eq(c1)]
+        m.d.sync += fresh.eq(adv & out_valid)
+        pend_t = fresh & ((prev[0].t != prev_old[0].t) | (prev[1].t != prev_old[1].t))
+        pend_l = fresh & ((prev[0].lab != prev_old[0].lab) | (prev[1].lab != prev_old[1].lab))
+        with m.If(pend_t):
+            m.d.sync += ch_t.eq(1)
+        with m.If(pend_l):
+            m.d.sync += ch_l.eq(1)
         wdata = Signal(pair)
         m.d.comb += [
             wdata[0].eq(Mux(fwd, new[0].as_value(), new[1].as_value())),
@@ -646,13 +692,14 @@ class PcnnEngine(wiring.Component):
                     m.next = "TURN"
             with m.State("TURN"):
                 m.d.comb += in_frame.eq(1)
-                done = labels_valid & ~ch_t & ~ch_l
+                any_t = ch_t | pend_t
+                done = labels_valid & ~any_t & ~(ch_l | pend_l)
                 m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
                 with m.If(done | (sweeps + 1 == p.max_sweeps)):
                     m.d.sync += [oa.eq(0), more.eq(1), ov.eq(0), conv.eq(done)]
                     m.next = "OUTPUT"
                 with m.Else():
-                    m.d.sync += labels_valid.eq(~ch_t)
+                    m.d.sync += labels_valid.eq(~any_t)
                     start_sweep(~fwd)
                     m.next = "SWEEP"
             with m.State("OUTPUT"):
