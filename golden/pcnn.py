@@ -304,9 +304,9 @@ def sweep_cycles(params=DEFAULT, *, ingest=False):
     """Clock cycles of one sweep pass without stalls. The engine updates a pixel pair per cycle
     and its last stage runs ``width/2 + 10`` pairs behind the fetch (3 cycles of frame-store read
     latency, ``width/2 + 1`` pairs of window, 6 pipeline stages before the last); the first sweep
-    takes its pixels from the input, one per cycle."""
+    takes its pixels from the input, one per cycle, through a one-pair queue (one cycle more)."""
     lag = params.width // 2 + 10
-    return (params.pixels if ingest else params.pixels // 2) + lag
+    return params.pixels + lag + 1 if ingest else params.pixels // 2 + lag
 
 
 def frame_cycles(sweeps, params=DEFAULT):

@@ -406,6 +406,11 @@ class PcnnEngine(wiring.Component):
         long_ = Signal()
         lane = Signal()                  # ingest: the next pixel is the pair's second
         hold_s = Signal(8)               # ingest: the pair's first stimulus
+        apos = Signal(range(P + 1))      # ingest: pixels of this frame assembled so far
+        a_more = Signal(init=1)          # apos < P
+        a_final = Signal(init=P == 1)    # apos == P - 1
+        pq_valid = Signal()              # ingest: an assembled pair waits for the sweep
+        pq_s = Signal(16)
         dropped = Signal(16)
         cycles = Signal(32)
         stalls = Signal(32)
@@ -449,11 +454,10 @@ class PcnnEngine(wiring.Component):
 
         # ---- control flags: registers set one step ahead from the counters
         fetch_on = Signal(init=1)        # step < Pp
-        final_fetch = Signal(init=Pp == 1)   # step == Pp - 1
         a_on = Signal()                  # a_start <= step < a_start + Pp
         at_last = Signal()               # step == last_step
         with m.If(adv):
-            m.d.sync += [final_fetch.eq(step == Pp - 2), at_last.eq(step == last_step - 1)]
+            m.d.sync += at_last.eq(step == last_step - 1)
             with m.If(step == Pp - 1):
                 m.d.sync += fetch_on.eq(0)
             with m.If(step == a_start - 1):
@@ -470,12 +474,12 @@ class PcnnEngine(wiring.Component):
         in_t2 = Signal(2 * p.t_bits)
         in3 = Signal(pair)
         m.d.comb += [
-            ramp_ports[0].addr.eq(hold_s), ramp_ports[1].addr.eq(pix_s),
+            ramp_ports[0].addr.eq(pq_s[:8]), ramp_ports[1].addr.eq(pq_s[8:]),
             ramp_ports[0].en.eq(adv), ramp_ports[1].en.eq(adv),
         ]
         with m.If(adv):
             m.d.sync += [
-                in_s1.eq(Cat(hold_s, pix_s)),
+                in_s1.eq(pq_s),
                 in_s2.eq(in_s1), in_t2.eq(Cat(ramp_ports[0].data, ramp_ports[1].data)),
                 in3[0].s.eq(in_s2[:8]), in3[1].s.eq(in_s2[8:]),
                 in3[0].t.eq(in_t2[:p.t_bits]), in3[1].t.eq(in_t2[p.t_bits:]),
@@ -550,8 +554,9 @@ class PcnnEngine(wiring.Component):
         # stage is one clamp and one comparison deep from ``prev``, like a single neuron:
         #   T0 = median(lo0, prev.t, h0)          if the first pixel links left, else h0
         #   T1 = median(lo1, T0, h1)              if the second links to the first, else h1
-        # with lo = min(t1, h); the composition of two such clamps is a clamp (lo01, hi01), and
-        # the labels reduce to comparisons of prev's label with b0 and b1 plus min(b0, b1).
+        # with lo = t1 (t1 <= t0 and so t1 <= h: the clamps are proper); the composition of two
+        # such clamps is a clamp (lo01, hi01), and the labels reduce to comparisons of prev's
+        # label with b0 and b1 plus min(b0, b1).
         def pstage(name, shape, value):
             r = Signal(shape, name=name)
             with m.If(adv):
@@ -563,7 +568,7 @@ class PcnnEngine(wiring.Component):
             return Mux(up > hi, hi, up)
 
         tb, lb = p.t_bits, p.seg_bits
-        lo = [Mux(n.t1 < n.h, n.t1, n.h) for n in (nrn0, nrn1)]
+        lo = [nrn0.t1, nrn1.t1]
         v7 = pstage("v7", 1, nrn0.out_valid)
         c = [pstage(f"c7_{k}", word, n.out_centre) for k, n in enumerate((nrn0, nrn1))]
         h = [pstage(f"h7_{k}", tb, n.h) for k, n in enumerate((nrn0, nrn1))]
@@ -633,15 +638,20 @@ class PcnnEngine(wiring.Component):
             first_addr = Mux(forward, 0, Pp - 1)
             m.d.sync += [step.eq(0), fwd.eq(forward), fa.eq(first_addr), ca.eq(first_addr),
                          ax.eq(0), ay.eq(0), left.eq(0), right.eq(Wp > 1), top.eq(0),
-                         bottom.eq(H > 1), fetch_on.eq(1), final_fetch.eq(Pp == 1),
+                         bottom.eq(H > 1), fetch_on.eq(1),
                          a_on.eq(0), at_last.eq(0)]
 
         m.d.comb += [store.r_addr.eq(fa), store.en.eq(adv)]
 
         with m.FSM(init="INGEST"):
             with m.State("INGEST"):
-                # Sweep 1: the fetch assembles pairs from the input stream, one pixel a cycle.
+                # Sweep 1. A pair assembler cuts the frame out of the input stream, one pixel a
+                # cycle, into a one-pair queue; the sweep steps whenever a pair is there, so the
+                # pipeline's enable depends on registers only.
                 m.d.comb += ingest.eq(1)
+                consume = fetch_on & pq_valid
+                m.d.comb += adv.eq(Mux(fetch_on, pq_valid, 1))
+                can = a_more & (~lane | ~pq_valid | consume)
                 take = Signal()
                 drop = Signal()
                 have = Signal()      # this cycle's pixel is here (taken, or invalid filling)
@@ -652,29 +662,34 @@ class PcnnEngine(wiring.Component):
                                  take.eq(fin.r_rdy & head.first), have.eq(take)]
                     with m.If(drop & (dropped != 0xFFFF)):
                         m.d.sync += dropped.eq(dropped + 1)
-                with m.Elif(fetch_on & ~fill):
+                with m.Elif(can & ~fill):
                     m.d.comb += [take.eq(fin.r_rdy), have.eq(fin.r_rdy), need.eq(1)]
-                with m.Elif(fetch_on):
+                with m.Elif(can):
                     m.d.comb += have.eq(1)
                 m.d.comb += [
-                    adv.eq(Mux(fetch_on, have & lane, 1)),
                     fin.r_en.eq(take | drop),
                     in_frame.eq(started | take),
                     stalled.eq(need & ~fin.r_rdy),
                 ]
+                with m.If(consume):
+                    m.d.sync += pq_valid.eq(0)
                 with m.If(have):
-                    m.d.sync += lane.eq(~lane)
+                    m.d.sync += [lane.eq(~lane), apos.eq(apos + 1), a_final.eq(apos == P - 2)]
+                    with m.If(a_final):
+                        m.d.sync += a_more.eq(0)
                     with m.If(~lane):
                         m.d.sync += hold_s.eq(pix_s)
+                    with m.Else():
+                        m.d.sync += [pq_s.eq(Cat(hold_s, pix_s)), pq_valid.eq(1)]
                 with m.If(take):
                     m.d.sync += started.eq(1)
                     with m.If(head.last):
                         m.d.sync += ended.eq(1)
-                        with m.If(~(final_fetch & lane)):
+                        with m.If(~a_final):
                             m.d.sync += short.eq(1)
-                    with m.Elif(final_fetch & lane):
+                    with m.Elif(a_final):
                         m.d.sync += long_.eq(1)
-                with m.If(started & fetch_on & ~ended & fin.r_rdy & head.first):
+                with m.If(started & a_more & ~ended & fin.r_rdy & head.first):
                     # A new frame begins inside this one: close this one as short.
                     m.d.sync += [ended.eq(1), short.eq(1)]
                 with m.If(adv):
@@ -736,7 +751,8 @@ class PcnnEngine(wiring.Component):
                     sum_data.stalls.eq(stalls),
                     started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
                     cycles.eq(0), stalls.eq(0), sweeps.eq(0), labels_valid.eq(1),
-                    ch_t.eq(0), ch_l.eq(0), lane.eq(0),
+                    ch_t.eq(0), ch_l.eq(0), lane.eq(0), apos.eq(0), a_more.eq(1),
+                    a_final.eq(P == 1), pq_valid.eq(0),
                     olane.eq(0), ofirst.eq(1), olast.eq(0), opix.eq(0),
                 ]
                 start_sweep(1)

@@ -181,7 +181,7 @@ def test_spiral_needs_many_sweeps():
 
 def test_frame_cycles():
     p = SMALL
-    ingest = p.pixels + p.width // 2 + 11
+    ingest = p.pixels + p.width // 2 + 12
     sweep = p.pixels // 2 + p.width // 2 + 11
     assert pcnn.frame_cycles(3, p) == ingest + 2 * sweep + p.pixels + 6
 
