@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from golden.pcnn import FrameError
 from golden.params import DEFAULT
+from golden.pcnn import FrameError
 from sim.cli import main
 from sim.host import Host
 
