@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 # Forwarded to `pcnnpose sim`, e.g. make sim ARGS="--frames 8 --images out/img"
 ARGS   ?=
 
-.PHONY: all sim test test-fast verilog synth bitstream bench lint venv clean
+.PHONY: all sim test test-fast verilog synth bench lint venv clean
 
 all: test
 
@@ -34,9 +34,6 @@ verilog: $(STAMP)
 
 synth: $(STAMP)
 	$(BIN)/pcnnpose synth --top pcnn --json build/synth-pcnn.json $(ARGS)
-
-bitstream: $(STAMP)
-	$(BIN)/pcnnpose bitstream --board ulx3s-85f --out build/bitstream $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/pcnnpose bench --json build/bench.json $(ARGS)
