@@ -87,8 +87,8 @@ def cmd_sim(args):
         trace = None
         if args.waves is not None:
             trace = "vcd" if str(args.waves).endswith(".vcd") else "fst"
-            if args.simulator == "amaranth" and trace != "vcd":
-                raise UsageError("the Amaranth simulator writes VCD: give --waves FILE.vcd")
+            if args.simulator != "verilator" and trace != "vcd":
+                raise UsageError(f"{args.simulator} writes VCD: give --waves FILE.vcd")
         host = Host(args.simulator, params, trace=trace)
         rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
                        waves=args.waves)
@@ -167,7 +167,8 @@ def build_parser():
                    "instead of a clip (also the default for non-default --width/--height)")
     p.add_argument("--frames", type=int, default=4, help="frames to simulate (default 4)")
     p.add_argument("--stages", default="pcnn", help="comma-separated stages (default pcnn)")
-    p.add_argument("--simulator", choices=["verilator", "amaranth"], default="verilator")
+    p.add_argument("--simulator", choices=["verilator", "icarus", "amaranth"], default="verilator",
+                   help="verilator (fast), icarus or amaranth (small frames)")
     _geometry(p)
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--images", default=None, help="write PNGs of depth and segments here")

@@ -7,7 +7,7 @@ Example::
     from sim.standin import standin_clip
 
     host = Host(simulator="verilator")          # builds the model once per configuration
-    report = host.run(standin_clip(frames=4))
+    report = host.run(standin_clip(frames=4))   # also Host("icarus"), Host("amaranth")
     print(report.text())                        # mismatches, cycles, sweeps, speed
     assert report.mismatches == 0
 """
@@ -22,7 +22,7 @@ from golden.params import DEFAULT, PcnnParams
 
 __all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "SIMULATORS"]
 
-SIMULATORS = ("verilator", "amaranth")
+SIMULATORS = ("verilator", "icarus", "amaranth")
 STAGES = ("pcnn",)
 
 
@@ -152,7 +152,7 @@ class Host:
 
     Parameters
     ----------
-    simulator : "verilator" | "amaranth"
+    simulator : "verilator" | "icarus" | "amaranth"
     params : PcnnParams
     log : callable for progress lines, or None
     trace : None, "fst" or "vcd": build the Verilator model with tracing (for ``waves``)
@@ -168,6 +168,9 @@ class Host:
         if simulator == "verilator":
             from hw.vsim import VerilatorSim
             self.backend = VerilatorSim("pcnn", params, trace=trace, log=log)
+        elif simulator == "icarus":
+            from hw.isim import IcarusSim
+            self.backend = IcarusSim("pcnn", params, log=log)
         else:
             from .pysim import AmaranthSim
             self.backend = AmaranthSim("pcnn", params)

@@ -41,6 +41,7 @@ def test_sim_waves(tmp_path, kind):
     (["sim", "--clip", "/nonexistent/clip.npz"], "no such clip"),
     (["sim", "--stages", "pcnn,detection"], "not built yet"),
     (["sim", "--frames", "0"], "--frames"),
+    (["sim", "--simulator", "amaranth", "--waves", "/tmp/w.fst"], "writes VCD"),
     (["synth", "--top", "nope"], "unknown top"),
     (["synth", "--device", "XC7A35T"], "unknown device"),
     (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),
