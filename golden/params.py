@@ -28,7 +28,8 @@ class PcnnParams:
     has fired (in this iteration or before).
 
     ``max_sweeps`` bounds the hardware's relaxation sweeps (and the golden sweep model's); a frame
-    that needs more is flagged as not converged.
+    that needs more is flagged as not converged. ``lanes`` is how many pixels the hardware updates
+    per clock in its sweeps (1, 2 or 4); it changes the cycle count, never a result.
     """
 
     width: int = 176
@@ -41,6 +42,7 @@ class PcnnParams:
     beta: int = 24
     tau: int = 3
     max_sweeps: int = 64
+    lanes: int = 2
 
     def __post_init__(self):
         for f in fields(self):
@@ -72,6 +74,8 @@ class PcnnParams:
             raise ValueError(f"tau must be in 0..255, not {self.tau}")
         if not 1 <= self.max_sweeps <= 255:
             raise ValueError(f"max_sweeps must be in 1..255, not {self.max_sweeps}")
+        if self.lanes not in (1, 2, 4):
+            raise ValueError(f"lanes must be 1, 2 or 4, not {self.lanes}")
 
     # Derived widths, used by the hardware layouts.
     @property

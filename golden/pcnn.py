@@ -26,7 +26,8 @@ from .params import DEFAULT
 
 __all__ = [
     "FrameError", "check_depth", "stimulus", "first_times", "literal", "relax", "segments",
-    "PcnnResult", "ref_pcnn", "sweep_cycles", "frame_cycles", "StreamFrame", "split_stream",
+    "PcnnResult", "ref_pcnn", "pipeline_lag", "sweep_cycles", "frame_cycles", "StreamFrame",
+    "split_stream",
 ]
 
 
@@ -300,13 +301,21 @@ def relax(s, params=DEFAULT):
     return t.astype(np.int32), lab.astype(np.int32), sweeps, converged
 
 
+def pipeline_lag(params=DEFAULT):
+    """How many pixel groups (``lanes`` pixels each) the engine's last stage runs behind its fetch:
+    3 cycles of frame-store read latency, a row plus one group of window, the neuron's 5 stages,
+    the lane-composition stages (``ceil(log2 lanes)``, at least 1) and one to prepare the link
+    tests."""
+    compose = max(1, (params.lanes - 1).bit_length())
+    return params.width // params.lanes + 1 + 3 + 5 + compose + 1
+
+
 def sweep_cycles(params=DEFAULT, *, ingest=False):
-    """Clock cycles of one sweep pass without stalls. The engine updates a pixel pair per cycle
-    and its last stage runs ``width/2 + 10`` pairs behind the fetch (3 cycles of frame-store read
-    latency, ``width/2 + 1`` pairs of window, 6 pipeline stages before the last); the first sweep
-    takes its pixels from the input, one per cycle, through a one-pair queue (one cycle more)."""
-    lag = params.width // 2 + 10
-    return params.pixels + lag + 1 if ingest else params.pixels // 2 + lag
+    """Clock cycles of one sweep pass without stalls: a group of ``lanes`` pixels per cycle plus
+    the pipeline's lag; the first sweep takes its pixels from the input, one per cycle, through a
+    one-group queue (one cycle more)."""
+    lag = pipeline_lag(params)
+    return params.pixels + lag + 1 if ingest else params.pixels // params.lanes + lag
 
 
 def frame_cycles(sweeps, params=DEFAULT):

@@ -5,18 +5,19 @@ the network's firing times through the equivalent circuit::
 
     T_i = min(t0_i, max(t1_i, min over similar neighbours j of T_j))
 
-two neuron updates per clock, in raster sweeps that alternate forward and backward and update in
-place; the same sweeps relax segment labels to the smallest pixel index of each segment.
+``params.lanes`` neuron updates per clock, in raster sweeps that alternate forward and backward
+and update in place; the same sweeps relax segment labels to the smallest pixel index of each
+segment.
 """
 
-from amaranth.hdl import Cat, Const, Module, Mux, Signal
+from amaranth.hdl import Array, Cat, Const, Module, Mux, Signal
 from amaranth.lib import data, stream, wiring
 from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
 from golden.params import DEFAULT, PcnnParams
-from golden.pcnn import first_times
+from golden.pcnn import first_times, pipeline_lag
 
 from .layouts import (
     depth_in_layout,
@@ -297,18 +298,19 @@ class PcnnEngine(wiring.Component):
     smallest raster index in the segment, ``params.no_segment`` where the neuron never fired),
     then one summary.
 
-    The frame store holds pixel pairs, and the sweeps update one pair per clock: two
-    :class:`Neuron` datapaths, the second pixel's left neighbour being the first one's new value
-    of the same cycle. The order of the updates is the raster order of ``golden.pcnn.relax``, so
-    pairs change the speed, not the result.
+    The frame store holds groups of ``params.lanes`` pixels, and the sweeps update one group per
+    clock: a :class:`Neuron` datapath per lane, each pixel's left neighbour being the previous
+    lane's new value of the same cycle (the last lane of the previous group for the first). The
+    order of the updates is the raster order of ``golden.pcnn.relax``, so lanes change the speed,
+    not the result.
 
     How a frame is processed:
 
     1. *Ingest + sweep 1.* Pixels (one per cycle) are converted to stimuli and written to the
-       frame store while a forward relaxation sweep runs ``width/2 + 10`` pairs behind the
-       input.
+       frame store while a forward relaxation sweep runs ``golden.pcnn.pipeline_lag`` groups
+       behind the input.
     2. *Sweeps.* Backward and forward sweeps alternate (a backward sweep is a forward one on the
-       frame turned by 180 degrees: pairs in reverse order, the two pixels of a pair swapped).
+       frame turned by 180 degrees: groups in reverse order, the pixels of a group reversed).
        Each updates every pixel's firing time and label in place from its 3x3 window (new values
        behind, old values ahead). Labels only count after a sweep left every firing time
        unchanged (until then each sweep restarts them from the pixel index). The engine stops
@@ -327,15 +329,15 @@ class PcnnEngine(wiring.Component):
     Parameters
     ----------
     params : PcnnParams
-        The engine needs an even ``width`` of at least 16 (the row above must be final before
-        the window reaches it).
+        ``width`` must be a multiple of ``lanes``, with at least ``pipeline_lag - 3 - width /
+        lanes + 2`` groups a row (the row above must be final before the window reaches it).
 
     Members
     -------
     i : In(stream.Signature(depth_in_layout))
         Depth pixels, through a 4-entry input FIFO (``ready`` does not depend on ``valid``).
     o : Out(stream.Signature(pcnn_out_layout(params)))
-        Results, raster order, with ``first``/``last``, from an 8-pair FIFO. Full backpressure.
+        Results, raster order, with ``first``/``last``, from an 8-group FIFO. Full backpressure.
     summary : Out(stream.Signature(pcnn_summary_layout))
         One per frame, valid once its last result pixel has been taken. The engine takes the next
         frame while a summary waits, and stalls only when a second one would overwrite it.
@@ -343,16 +345,27 @@ class PcnnEngine(wiring.Component):
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
-        need = 2 * (Neuron.LATENCY + 3)
-        if params.width % 2 or params.width < need:
+        n = params.lanes
+        k = self.stages_before_last(params)
+        need = n * (k + 2)
+        if params.width % n or params.width < need:
             self._MustUse__silence = True
-            raise ValueError(f"the engine needs an even frame width of at least {need}, not "
-                             f"{params.width}")
+            raise ValueError(f"with {n} lane(s) the engine needs a frame width that is a multiple "
+                             f"of {n} and at least {need}, not {params.width}")
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(pcnn_out_layout(params))),
             "summary": Out(stream.Signature(pcnn_summary_layout)),
         })
+
+    @staticmethod
+    def compose_levels(params):
+        return max(1, (params.lanes - 1).bit_length())
+
+    @classmethod
+    def stages_before_last(cls, params):
+        """Pipeline stages between the window (stage 1) and the last stage."""
+        return Neuron.LATENCY + cls.compose_levels(params) + 1
 
     @property
     def params(self):
@@ -361,26 +374,33 @@ class PcnnEngine(wiring.Component):
     def elaborate(self, platform):
         m = Module()
         p = self._params
+        N = p.lanes
+        lb_n = (N - 1).bit_length()          # address bits of a lane
         W, H, P = p.width, p.height, p.pixels
-        Wp, Pp = W // 2, P // 2
+        Wg, Pg = W // N, P // N
         word = pcnn_word_layout(p)
-        pair = data.ArrayLayout(word, 2)
+        group = data.ArrayLayout(word, N)
         res_layout = data.StructLayout({"t": p.t_bits, "seg": p.seg_bits})
-        res_pair = data.ArrayLayout(res_layout, 2)
+        res_group = data.ArrayLayout(res_layout, N)
         never = p.never
+        tb, lb = p.t_bits, p.seg_bits
         LF = BankedStore.LATENCY
-        K = Neuron.LATENCY + 1               # the neuron fronts, then the pair stage
-        a_start = Wp + 1 + LF                # step at which the stage-1 centre is pair 0
-        last_step = Pp - 1 + a_start + K     # step at which the last stage holds the last pair
+        K = self.stages_before_last(p)
+        a_start = Wg + 1 + LF                # step at which the stage-1 centre is group 0
+        last_step = Pg - 1 + a_start + K     # step at which the last stage holds the last group
+        assert a_start + K == pipeline_lag(p)
 
-        m.submodules.store = store = BankedStore(pair, Pp)
+        m.submodules.store = store = BankedStore(group, Pg)
         m.submodules.fin = fin = SyncFIFOBuffered(width=depth_in_layout.size, depth=4)
-        m.submodules.fout = fout = SyncFIFOBuffered(width=res_pair.size, depth=8)
-        m.submodules.nrn0 = nrn0 = Neuron(p)
-        m.submodules.nrn1 = nrn1 = Neuron(p)
+        m.submodules.fout = fout = SyncFIFOBuffered(width=res_group.size, depth=8)
+        nrns = []
+        for k in range(N):
+            nrn = Neuron(p)
+            m.submodules[f"nrn{k}"] = nrn
+            nrns.append(nrn)
         t0s, _ = first_times(list(range(256)), p)
         ramp_ports = []
-        for k in range(2):
+        for k in range(N):
             mem = Memory(shape=p.t_bits, depth=256, init=[int(a) for a in t0s])
             m.submodules[f"ramp_in{k}"] = mem
             ramp_ports.append(mem.read_port())
@@ -393,33 +413,33 @@ class PcnnEngine(wiring.Component):
         sweeps = Signal(8)
         conv = Signal()
         step = Signal(range(last_step + 2))
-        fa = Signal(range(Pp))           # real pair address fetched this step
-        fa1 = Signal(range(Pp))
-        fa2 = Signal(range(Pp))
-        fa3 = Signal(range(Pp))          # ... of the pair in `src`
-        ax = Signal(range(Wp))           # virtual pair column / row of the stage-1 centre
+        fa = Signal(range(Pg))           # real group address fetched this step
+        fa1 = Signal(range(Pg))
+        fa2 = Signal(range(Pg))
+        fa3 = Signal(range(Pg))          # ... of the group in `src`
+        ax = Signal(range(Wg))           # virtual group column / row of the stage-1 centre
         ay = Signal(range(H + 1))
-        ca = Signal(range(Pp))           # real pair address of the last stage's centre
+        ca = Signal(range(Pg))           # real group address of the last stage's centre
         started = Signal()
         ended = Signal()
         short = Signal()
         long_ = Signal()
-        lane = Signal()                  # ingest: the next pixel is the pair's second
-        hold_s = Signal(8)               # ingest: the pair's first stimulus
+        lane = Signal(range(N))          # ingest: the lane of the next pixel
+        hold_s = Signal(8 * N)           # ingest: the group's stimuli so far
         apos = Signal(range(P + 1))      # ingest: pixels of this frame assembled so far
         a_more = Signal(init=1)          # apos < P
         a_final = Signal(init=P == 1)    # apos == P - 1
-        pq_valid = Signal()              # ingest: an assembled pair waits for the sweep
-        pq_s = Signal(16)
+        pq_valid = Signal()              # ingest: an assembled group waits for the sweep
+        pq_s = Signal(8 * N)
         dropped = Signal(16)
         cycles = Signal(32)
         stalls = Signal(32)
         sum_valid = Signal()
         sum_data = Signal(pcnn_summary_layout)
-        oa = Signal(range(Pp + 1))       # next pair to read in the output pass
-        more = Signal()                  # oa != Pp
+        oa = Signal(range(Pg + 1))       # next group to read in the output pass
+        more = Signal()                  # oa != Pg
         ov = Signal(LF)                  # output reads in flight, one bit per pipeline stage
-        olane = Signal()                 # output: sending the pair's second pixel
+        olane = Signal(range(N))         # output: the lane being sent
         ofirst = Signal(init=1)
         olast = Signal()
         opix = Signal(range(P + 1))
@@ -438,126 +458,138 @@ class PcnnEngine(wiring.Component):
         with m.If(self.summary.valid & self.summary.ready):
             m.d.sync += sum_valid.eq(0)
 
-        # ---- output serialiser: pairs from the FIFO, one pixel per beat
-        opair = res_pair(fout.r_data)
-        cur = Mux(olane, opair[1].as_value(), opair[0].as_value())
-        cur = res_layout(cur)
+        # ---- output serialiser: groups from the FIFO, one pixel per beat
+        ogroup = res_group(fout.r_data)
+        cur = res_layout(Array([ogroup[k].as_value() for k in range(N)])[olane])
+        last_lane = olane == N - 1
         m.d.comb += [
             self.o.valid.eq(fout.r_rdy),
             self.o.p.t.eq(cur.t), self.o.p.seg.eq(cur.seg),
             self.o.p.first.eq(ofirst), self.o.p.last.eq(olast),
-            fout.r_en.eq(self.o.valid & self.o.ready & olane),
+            fout.r_en.eq(self.o.valid & self.o.ready & last_lane),
         ]
         with m.If(self.o.valid & self.o.ready):
-            m.d.sync += [olane.eq(~olane), ofirst.eq(0), olast.eq(opix == P - 2),
-                         opix.eq(opix + 1)]
+            m.d.sync += [olane.eq(Mux(last_lane, 0, olane + 1)), ofirst.eq(0),
+                         olast.eq(opix == P - 2), opix.eq(opix + 1)]
 
         # ---- control flags: registers set one step ahead from the counters
-        fetch_on = Signal(init=1)        # step < Pp
-        a_on = Signal()                  # a_start <= step < a_start + Pp
+        fetch_on = Signal(init=1)        # step < Pg
+        a_on = Signal()                  # a_start <= step < a_start + Pg
         at_last = Signal()               # step == last_step
         with m.If(adv):
             m.d.sync += at_last.eq(step == last_step - 1)
-            with m.If(step == Pp - 1):
+            with m.If(step == Pg - 1):
                 m.d.sync += fetch_on.eq(0)
             with m.If(step == a_start - 1):
                 m.d.sync += a_on.eq(1)
-            with m.If(step == a_start + Pp - 1):
+            with m.If(step == a_start + Pg - 1):
                 m.d.sync += a_on.eq(0)
 
         # ---- ingest conversion, three stages like the frame store's read latency
         fill = ended | (started & fin.r_rdy & head.first)
         in_depth = Mux(fill, 0, head.depth)
         pix_s = stimulus_of(in_depth, p)
-        in_s1 = Signal(16)
-        in_s2 = Signal(16)
-        in_t2 = Signal(2 * p.t_bits)
-        in3 = Signal(pair)
-        m.d.comb += [
-            ramp_ports[0].addr.eq(pq_s[:8]), ramp_ports[1].addr.eq(pq_s[8:]),
-            ramp_ports[0].en.eq(adv), ramp_ports[1].en.eq(adv),
-        ]
+        in_s1 = Signal(8 * N)
+        in_s2 = Signal(8 * N)
+        in_t2 = Signal(tb * N)
+        in3 = Signal(group)
+        for k in range(N):
+            m.d.comb += [ramp_ports[k].addr.eq(pq_s[8 * k:8 * k + 8]), ramp_ports[k].en.eq(adv)]
         with m.If(adv):
             m.d.sync += [
-                in_s1.eq(pq_s),
-                in_s2.eq(in_s1), in_t2.eq(Cat(ramp_ports[0].data, ramp_ports[1].data)),
-                in3[0].s.eq(in_s2[:8]), in3[1].s.eq(in_s2[8:]),
-                in3[0].t.eq(in_t2[:p.t_bits]), in3[1].t.eq(in_t2[p.t_bits:]),
+                in_s1.eq(pq_s), in_s2.eq(in_s1),
+                in_t2.eq(Cat(*[rp.data for rp in ramp_ports])),
                 fa1.eq(fa), fa2.eq(fa1), fa3.eq(fa2),
             ]
+            m.d.sync += [in3[k].s.eq(in_s2[8 * k:8 * k + 8]) for k in range(N)]
+            m.d.sync += [in3[k].t.eq(in_t2[tb * k:tb * k + tb]) for k in range(N)]
 
-        # ---- the window source: the pair fetched three steps ago, in virtual lane order, with
+        # ---- the window source: the group fetched three steps ago, in virtual lane order, with
         # labels restarted from the pixel index when the previous sweep changed a firing time
         stored = store.r_data
-        real_addr = [Cat(Const(0, 1), fa3), Cat(Const(1, 1), fa3)]
-        src = Signal(pair)
-        for v in range(2):
-            r = Mux(fwd, stored[v].as_value(), stored[1 - v].as_value())
-            r = word(r)
-            addr = Mux(fwd, real_addr[v], real_addr[1 - v])
+        src = Signal(group)
+        for v in range(N):
+            r = word(Mux(fwd, stored[v].as_value(), stored[N - 1 - v].as_value()))
+            addr = Cat(Mux(fwd, v, N - 1 - v)[:lb_n], fa3) if N > 1 else fa3
             m.d.comb += [
                 src[v].s.eq(Mux(ingest, in3[v].s, r.s)),
                 src[v].t.eq(Mux(ingest, in3[v].t, r.t)),
                 src[v].lab.eq(Mux(ingest | ~labels_valid, addr, r.lab)),
             ]
 
-        # ---- window taps for the stage-1 centre pair a: old pairs a+Wp+1 .. a-1, new pairs
-        # a-Wp-1 .. a-Wp+1 (from the results)
+        # ---- window taps for the stage-1 centre group a: old groups a+Wg+1 .. a-1, new groups
+        # a-Wg-1 .. a-Wg+1 (from the results)
         def reg(value, name):
-            r = Signal(pair, name=name)
+            r = Signal(group, name=name)
             with m.If(adv):
                 m.d.sync += r.eq(value)
             return r
 
         def delay(value, n, name):
-            dl = DelayLine(pair, n)
+            dl = DelayLine(group, n)
             m.submodules[name] = dl
             m.d.comb += [dl.en.eq(adv), dl.i.eq(value)]
             return dl.o
 
-        prev = Signal(pair)                          # the last stage's previous result
-        o_wp1 = src                                  # a + Wp + 1
-        o_w = reg(o_wp1, "o_w")                      # a + Wp
-        o_wm1 = reg(o_w, "o_wm1")                    # a + Wp - 1
-        o_p1 = delay(o_wm1, Wp - 2, "old_line")      # a + 1
+        prev = Signal(group)                         # the last stage's previous result
+        o_wp1 = src                                  # a + Wg + 1
+        o_w = reg(o_wp1, "o_w")                      # a + Wg
+        o_wm1 = reg(o_w, "o_wm1")                    # a + Wg - 1
+        o_p1 = delay(o_wm1, Wg - 2, "old_line")      # a + 1
         o_0 = reg(o_p1, "o_0")                       # a
-        o_m1 = reg(o_0, "o_m1")                      # a - 1 (the stimulus of its second pixel)
-        n_wm1 = delay(prev, Wp - K - 2, "new_line")  # a - Wp + 1
-        n_w = reg(n_wm1, "n_w")                      # a - Wp
-        n_wp1 = reg(n_w, "n_wp1")                    # a - Wp - 1
+        o_m1 = reg(o_0, "o_m1")                      # a - 1 (the stimulus of its last pixel)
+        n_wm1 = delay(prev, Wg - K - 2, "new_line")  # a - Wg + 1
+        n_w = reg(n_wm1, "n_w")                      # a - Wg
+        n_wp1 = reg(n_w, "n_wp1")                    # a - Wg - 1
 
-        left, right = Signal(), Signal(init=Wp > 1)
+        left, right = Signal(), Signal(init=Wg > 1)
         top, bottom = Signal(), Signal(init=H > 1)
         one = Const(1, 1)
-        lanes = [
-            (nrn0, o_0[0],
-             [n_wp1[1], n_w[0], n_w[1], o_m1[1], o_0[1], o_wm1[1], o_w[0], o_w[1]],
-             [top & left, top, top, left, one, bottom & left, bottom, bottom]),
-            (nrn1, o_0[1],
-             [n_w[0], n_w[1], n_wm1[0], o_0[0], o_p1[0], o_w[0], o_w[1], o_wp1[0]],
-             [top, top, top & right, one, right, bottom, bottom, bottom & right]),
-        ]
-        for nrn, centre, nbs, present in lanes:
-            m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(centre)]
+        rows = {-1: (n_wp1, n_w, n_wm1), 0: (o_m1, o_0, o_p1), 1: (o_wm1, o_w, o_wp1)}
+
+        def tap(dy, j):
+            # Pixel j of the centre group's row dy, j in -1 .. N: the neighbouring groups' edges.
+            before, here, after = rows[dy]
+            if j < 0:
+                return before[N - 1]
+            if j >= N:
+                return after[0]
+            return here[j]
+
+        dirs = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+        for k, nrn in enumerate(nrns):
+            nbs, present = [], []
+            for dy, dx in dirs:
+                nbs.append(tap(dy, k + dx))
+                pres = one
+                if dy == -1:
+                    pres = pres & top
+                if dy == 1:
+                    pres = pres & bottom
+                if k + dx < 0:
+                    pres = pres & left
+                if k + dx >= N:
+                    pres = pres & right
+                present.append(pres)
+            m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(o_0[k])]
             for j in range(8):
                 m.d.comb += [nrn.nb[j].eq(nbs[j]), nrn.present[j].eq(present[j])]
         with m.If(adv & a_on):
-            with m.If(ax == Wp - 1):
-                m.d.sync += [ax.eq(0), ay.eq(ay + 1), left.eq(0), right.eq(Wp > 1), top.eq(1),
+            with m.If(ax == Wg - 1):
+                m.d.sync += [ax.eq(0), ay.eq(ay + 1), left.eq(0), right.eq(Wg > 1), top.eq(1),
                              bottom.eq(ay + 1 != H - 1)]
             with m.Else():
-                m.d.sync += [ax.eq(ax + 1), left.eq(1), right.eq(ax + 1 != Wp - 1)]
+                m.d.sync += [ax.eq(ax + 1), left.eq(1), right.eq(ax + 1 != Wg - 1)]
 
-        # ---- the last two stages: the left neighbours. The first pixel's is the previous
-        # pair's second pixel (``prev``, one cycle old); the second pixel's is the first one's
-        # new value of the same cycle. The pair stage composes the two updates so that the last
-        # stage is one clamp and one comparison deep from ``prev``, like a single neuron:
-        #   T0 = median(lo0, prev.t, h0)          if the first pixel links left, else h0
-        #   T1 = median(lo1, T0, h1)              if the second links to the first, else h1
-        # with lo = t1 (t1 <= t0 and so t1 <= h: the clamps are proper); the composition of two
-        # such clamps is a clamp (lo01, hi01), and the labels reduce to comparisons of prev's
-        # label with b0 and b1 plus min(b0, b1).
-        def pstage(name, shape, value):
+        # ---- the lane stages and the last stage: the left neighbours. Each pixel's update from
+        # its left neighbour is a clamp of the left's new T, ``T = clip(T_left, t1, h)`` when
+        # similar (t1 <= t0 and so t1 <= h), else the constant h (a clamp with lo = hi = h).
+        # Clamps compose into clamps, so a prefix scan over the lanes gives every lane's T as
+        # one clamp of the previous group's last T (``prev``): the last stage is one clamp deep,
+        # the engine's only feedback loop. Each lane's link test (left's new T equal to my old
+        # T) becomes comparisons of prev.t with constants, and each label the minimum of a run
+        # of lanes' b (and prev's label when the run reaches back to it).
+        def lstage(name, shape, value):
             r = Signal(shape, name=name)
             with m.If(adv):
                 m.d.sync += r.eq(value)
@@ -567,64 +599,102 @@ class PcnnEngine(wiring.Component):
             up = Mux(x < lo, lo, x)
             return Mux(up > hi, hi, up)
 
-        tb, lb = p.t_bits, p.seg_bits
-        lo = [nrn0.t1, nrn1.t1]
-        v7 = pstage("v7", 1, nrn0.out_valid)
-        c = [pstage(f"c7_{k}", word, n.out_centre) for k, n in enumerate((nrn0, nrn1))]
-        h = [pstage(f"h7_{k}", tb, n.h) for k, n in enumerate((nrn0, nrn1))]
-        lo7 = pstage("lo7_0", tb, lo[0])
-        b = [pstage(f"b7_{k}", lb, n.b) for k, n in enumerate((nrn0, nrn1))]
-        sl = [pstage(f"sl7_{k}", 1, n.sim_left) for k, n in enumerate((nrn0, nrn1))]
-        lo01 = pstage("lo01", tb, clip(lo[0], lo[1], nrn1.h))
-        hi01 = pstage("hi01", tb, clip(nrn0.h, lo[1], nrn1.h))
-        m01 = pstage("m01", lb, Mux(nrn0.b < nrn1.b, nrn0.b, nrn1.b))
-        # Whether T0 will equal the second pixel's old firing time x (its link test), decided
-        # by comparing prev.t with constants only: clip(v, lo, hi) == x iff v <= lo == x, or
-        # v >= hi == x, or v == x strictly inside.
-        x = nrn1.out_centre.t
-        x_lo = pstage("x_lo", 1, x == lo[0])
-        x_hi = pstage("x_hi", 1, x == nrn0.h)
-        x_in = pstage("x_in", 1, (lo[0] < x) & (x < nrn0.h))
+        lo = [Mux(n.sim_left, n.t1, n.h) for n in nrns]
+        hi = [n.h for n in nrns]
+        bmin = {(k, k): n.b for k, n in enumerate(nrns)}
+        cw = [n.out_centre for n in nrns]
+        sl = [n.sim_left for n in nrns]
+        valid = nrns[0].out_valid
+        levels = self.compose_levels(p)
+        for lvl in range(levels):
+            d = 1 << lvl
+            nlo, nhi = list(lo), list(hi)
+            for k in range(d, N):
+                nlo[k] = clip(lo[k - d], lo[k], hi[k])
+                nhi[k] = clip(hi[k - d], lo[k], hi[k])
+            nb = {}
+            for (r, k), v in bmin.items():
+                nb[(r, k)] = v
+            for r in range(N):
+                for k in range(r + d, min(N, r + 2 * d)):
+                    mid = r + d - 1
+                    nb[(r, k)] = Mux(bmin[(r, mid)] < bmin[(mid + 1, k)], bmin[(r, mid)],
+                                     bmin[(mid + 1, k)])
+            lo = [lstage(f"lo{lvl}_{k}", tb, v) for k, v in enumerate(nlo)]
+            hi = [lstage(f"hi{lvl}_{k}", tb, v) for k, v in enumerate(nhi)]
+            bmin = {rk: lstage(f"b{lvl}_{rk[0]}_{rk[1]}", lb, v) for rk, v in nb.items()}
+            cw = [lstage(f"c{lvl}_{k}", word, v) for k, v in enumerate(cw)]
+            sl = [lstage(f"sl{lvl}_{k}", 1, v) for k, v in enumerate(sl)]
+            valid = lstage(f"v{lvl}", 1, valid)
+        # Link-test preparation: the T that lane k's left neighbour gets is clip(pt, LO, HI) with
+        # the composite of lanes 0..k-1 (for lane 0: pt itself); clip(v, lo, hi) == x iff
+        # v <= lo == x, or v >= hi == x, or v == x strictly inside.
+        prep = []
+        for k in range(N):
+            x = cw[k].t
+            plo, phi = (Const(0, tb), Const(never, tb)) if k == 0 else (lo[k - 1], hi[k - 1])
+            prep.append((lstage(f"xlo_{k}", 1, x == plo), lstage(f"xhi_{k}", 1, x == phi),
+                         lstage(f"xin_{k}", 1, (plo < x) & (x < phi)),
+                         lstage(f"plo_{k}", tb, plo), lstage(f"phi_{k}", tb, phi)))
+        lo = [lstage(f"lof_{k}", tb, v) for k, v in enumerate(lo)]
+        hi = [lstage(f"hif_{k}", tb, v) for k, v in enumerate(hi)]
+        bmin = {rk: lstage(f"bf_{rk[0]}_{rk[1]}", lb, v) for rk, v in bmin.items()}
+        cw = [lstage(f"cf_{k}", word, v) for k, v in enumerate(cw)]
+        sl = [lstage(f"slf_{k}", 1, v) for k, v in enumerate(sl)]
+        valid = lstage("vf", 1, valid)
 
-        pt, pl = prev[1].t, prev[1].lab
-        t0_new = Mux(sl[0], clip(pt, lo7, h[0]), h[0])
-        t1_new = Mux(sl[1], Mux(sl[0], clip(pt, lo01, hi01), hi01), h[1])
-        link0 = sl[0] & (c[0].t != never) & (pt == c[0].t)
-        take0 = link0 & (pl < b[0])
-        l0_new = Mux(take0, pl, b[0])
-        t0_is_x = Mux(sl[0], (x_lo & (pt <= lo7)) | (x_hi & (pt >= h[0])) | (x_in & (pt == c[1].t)),
-                      h[0] == c[1].t)
-        link1 = sl[1] & (c[1].t != never) & t0_is_x
-        l1_new = Mux(link1, Mux(take0, Mux(pl < b[1], pl, b[1]), m01), b[1])
-        c0, c1 = c
-        new = Signal(pair)
-        m.d.comb += [
-            new[0].s.eq(c0.s), new[0].t.eq(t0_new), new[0].lab.eq(l0_new),
-            new[1].s.eq(c1.s), new[1].t.eq(t1_new), new[1].lab.eq(l1_new),
-        ]
-        out_valid = v7
+        # The last stage.
+        pt, pl = prev[N - 1].t, prev[N - 1].lab
+        t_new = [clip(pt, lo[k], hi[k]) for k in range(N)]
+        link = []
+        for k in range(N):
+            xlo, xhi, xin, plo, phi = prep[k]
+            left_is_x = (xlo & (pt <= plo)) | (xhi & (pt >= phi)) | (xin & (pt == cw[k].t))
+            link.append(sl[k] & (cw[k].t != never) & left_is_x)
+        l_new = []
+        for k in range(N):
+            # The run of lanes ending at k whose links all hold back to lane r.
+            value = bmin[(k, k)]
+            for r in range(k - 1, -1, -1):
+                cond = link[r + 1]
+                for q in range(r + 2, k + 1):
+                    cond = cond & link[q]
+                value = Mux(cond, bmin[(r, k)], value)
+            whole = link[0]
+            for q in range(1, k + 1):
+                whole = whole & link[q]
+            value = Mux(whole & (pl < bmin[(0, k)]), pl, value)
+            l_new.append(value)
+        new = Signal(group)
+        for k in range(N):
+            m.d.comb += [new[k].s.eq(cw[k].s), new[k].t.eq(t_new[k]), new[k].lab.eq(l_new[k])]
+        out_valid = valid
         # The change flags compare the registered results with the registered old words one
-        # cycle later, off the feedback path; the TURN state adds the last pair's comparison.
-        prev_old = Signal(pair)
+        # cycle later, off the feedback path; the TURN state adds the last group's comparison.
+        prev_old = Signal(group)
         fresh = Signal()
         with m.If(adv & out_valid):
-            m.d.sync += [prev.eq(new), prev_old[0].eq(c0), prev_old[1].eq(c1)]
+            m.d.sync += [prev.eq(new)] + [prev_old[k].eq(cw[k]) for k in range(N)]
         m.d.sync += fresh.eq(adv & out_valid)
-        pend_t = fresh & ((prev[0].t != prev_old[0].t) | (prev[1].t != prev_old[1].t))
-        pend_l = fresh & ((prev[0].lab != prev_old[0].lab) | (prev[1].lab != prev_old[1].lab))
+        diff_t = Const(0, 1)
+        diff_l = Const(0, 1)
+        for k in range(N):
+            diff_t = diff_t | (prev[k].t != prev_old[k].t)
+            diff_l = diff_l | (prev[k].lab != prev_old[k].lab)
+        pend_t = fresh & diff_t
+        pend_l = fresh & diff_l
         with m.If(pend_t):
             m.d.sync += ch_t.eq(1)
         with m.If(pend_l):
             m.d.sync += ch_l.eq(1)
-        wdata = Signal(pair)
-        m.d.comb += [
-            wdata[0].eq(Mux(fwd, new[0].as_value(), new[1].as_value())),
-            wdata[1].eq(Mux(fwd, new[1].as_value(), new[0].as_value())),
-            store.w_addr.eq(ca), store.w_data.eq(wdata), store.w_en.eq(adv & out_valid),
-        ]
+        wdata = Signal(group)
+        for k in range(N):
+            m.d.comb += wdata[k].eq(Mux(fwd, new[k].as_value(), new[N - 1 - k].as_value()))
+        m.d.comb += [store.w_addr.eq(ca), store.w_data.eq(wdata),
+                     store.w_en.eq(adv & out_valid)]
 
         def step_addr(a):
-            return Mux(fwd, Mux(a == Pp - 1, 0, a + 1), Mux(a == 0, Pp - 1, a - 1))
+            return Mux(fwd, Mux(a == Pg - 1, 0, a + 1), Mux(a == 0, Pg - 1, a - 1))
 
         with m.If(adv & out_valid):
             m.d.sync += ca.eq(step_addr(ca))
@@ -635,23 +705,23 @@ class PcnnEngine(wiring.Component):
                 m.d.sync += stalls.eq(stalls + 1)
 
         def start_sweep(forward):
-            first_addr = Mux(forward, 0, Pp - 1)
+            first_addr = Mux(forward, 0, Pg - 1)
             m.d.sync += [step.eq(0), fwd.eq(forward), fa.eq(first_addr), ca.eq(first_addr),
-                         ax.eq(0), ay.eq(0), left.eq(0), right.eq(Wp > 1), top.eq(0),
-                         bottom.eq(H > 1), fetch_on.eq(1),
-                         a_on.eq(0), at_last.eq(0)]
+                         ax.eq(0), ay.eq(0), left.eq(0), right.eq(Wg > 1), top.eq(0),
+                         bottom.eq(H > 1), fetch_on.eq(1), a_on.eq(0), at_last.eq(0)]
 
         m.d.comb += [store.r_addr.eq(fa), store.en.eq(adv)]
 
         with m.FSM(init="INGEST"):
             with m.State("INGEST"):
-                # Sweep 1. A pair assembler cuts the frame out of the input stream, one pixel a
-                # cycle, into a one-pair queue; the sweep steps whenever a pair is there, so the
-                # pipeline's enable depends on registers only.
+                # Sweep 1. A group assembler cuts the frame out of the input stream, one pixel a
+                # cycle, into a one-group queue; the sweep steps whenever a group is there, so
+                # the pipeline's enable depends on registers only.
                 m.d.comb += ingest.eq(1)
                 consume = fetch_on & pq_valid
                 m.d.comb += adv.eq(Mux(fetch_on, pq_valid, 1))
-                can = a_more & (~lane | ~pq_valid | consume)
+                closing = lane == N - 1
+                can = a_more & (~closing | ~pq_valid | consume)
                 take = Signal()
                 drop = Signal()
                 have = Signal()      # this cycle's pixel is here (taken, or invalid filling)
@@ -674,13 +744,17 @@ class PcnnEngine(wiring.Component):
                 with m.If(consume):
                     m.d.sync += pq_valid.eq(0)
                 with m.If(have):
-                    m.d.sync += [lane.eq(~lane), apos.eq(apos + 1), a_final.eq(apos == P - 2)]
+                    m.d.sync += [lane.eq(Mux(closing, 0, lane + 1)), apos.eq(apos + 1),
+                                 a_final.eq(apos == P - 2)]
                     with m.If(a_final):
                         m.d.sync += a_more.eq(0)
-                    with m.If(~lane):
-                        m.d.sync += hold_s.eq(pix_s)
-                    with m.Else():
-                        m.d.sync += [pq_s.eq(Cat(hold_s, pix_s)), pq_valid.eq(1)]
+                    with m.Switch(lane):
+                        for k in range(N - 1):
+                            with m.Case(k):
+                                m.d.sync += hold_s[8 * k:8 * k + 8].eq(pix_s)
+                    with m.If(closing):
+                        m.d.sync += [pq_s.eq(Cat(hold_s[:8 * (N - 1)], pix_s)),
+                                     pq_valid.eq(1)]
                 with m.If(take):
                     m.d.sync += started.eq(1)
                     with m.If(head.last):
@@ -718,7 +792,7 @@ class PcnnEngine(wiring.Component):
                     start_sweep(~fwd)
                     m.next = "SWEEP"
             with m.State("OUTPUT"):
-                # Pair reads flow through the store's pipeline into the output FIFO; a read is
+                # Group reads flow through the store's pipeline into the output FIFO; a read is
                 # only issued when the FIFO has room for it and for those in flight, so the FIFO
                 # never overflows and, once full, never runs dry while reads are pending.
                 inflight = ov[0] + ov[1] + ov[2]
@@ -726,14 +800,14 @@ class PcnnEngine(wiring.Component):
                 m.d.comb += [store.r_addr.eq(oa), store.en.eq(1), in_frame.eq(1)]
                 m.d.sync += ov.eq(Cat(issue, ov[:-1]))
                 with m.If(issue):
-                    m.d.sync += [oa.eq(oa + 1), more.eq(oa != Pp - 1)]
-                rp = Signal(res_pair)
-                for v in range(2):
+                    m.d.sync += [oa.eq(oa + 1), more.eq(oa != Pg - 1)]
+                rg = Signal(res_group)
+                for v in range(N):
                     m.d.comb += [
-                        rp[v].t.eq(stored[v].t),
-                        rp[v].seg.eq(Mux(stored[v].t == never, p.no_segment, stored[v].lab)),
+                        rg[v].t.eq(stored[v].t),
+                        rg[v].seg.eq(Mux(stored[v].t == never, p.no_segment, stored[v].lab)),
                     ]
-                m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rp)]
+                m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rg)]
                 drained = ~more & (inflight == 0) & (fout.level == 0)
                 m.d.comb += stalled.eq((self.o.valid & ~self.o.ready) | (drained & sum_valid))
                 with m.If(drained & ~sum_valid):
