@@ -23,6 +23,8 @@ def _params(args):
         kw["width"] = args.width
     if getattr(args, "height", None) is not None:
         kw["height"] = args.height
+    if getattr(args, "lanes", None) is not None:
+        kw["lanes"] = args.lanes
     return DEFAULT.replace(**kw) if kw else DEFAULT
 
 
@@ -152,6 +154,8 @@ def cmd_bench(args):
 def _geometry(p):
     p.add_argument("--width", type=int, default=None, help="frame width (default 176)")
     p.add_argument("--height", type=int, default=None, help="frame height (default 144)")
+    p.add_argument("--lanes", type=int, default=None, choices=(1, 2, 4),
+                   help="pixels the engine updates per clock (default 2)")
 
 
 def build_parser():
