@@ -83,14 +83,16 @@ def cmd_sim(args):
         raise UsageError(f"stage(s) not built yet: {', '.join(unknown)} (available: pcnn)")
     if args.frames < 1:
         raise UsageError("--frames must be >= 1")
+    trace = None
+    if args.waves is not None:
+        trace = "vcd" if str(args.waves).endswith(".vcd") else "fst"
+        if args.simulator != "verilator" and trace != "vcd":
+            raise UsageError(f"{args.simulator} writes VCD: give --waves FILE.vcd")
+    if not 0 <= args.in_gap < 1 or not 0 <= args.out_stall < 1:
+        raise UsageError("--in-gap and --out-stall are probabilities in [0, 1)")
     frames, source = _load_frames(args, params)
     print(f"frames: {len(frames)} from {source}")
     try:
-        trace = None
-        if args.waves is not None:
-            trace = "vcd" if str(args.waves).endswith(".vcd") else "fst"
-            if args.simulator != "verilator" and trace != "vcd":
-                raise UsageError(f"{args.simulator} writes VCD: give --waves FILE.vcd")
         host = Host(args.simulator, params, trace=trace)
         rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
                        waves=args.waves)

@@ -42,6 +42,7 @@ def test_sim_waves(tmp_path, kind):
     (["sim", "--stages", "pcnn,detection"], "not built yet"),
     (["sim", "--frames", "0"], "--frames"),
     (["sim", "--simulator", "amaranth", "--waves", "/tmp/w.fst"], "writes VCD"),
+    (["sim", "--out-stall", "1.5"], "probabilities"),
     (["synth", "--top", "nope"], "unknown top"),
     (["synth", "--device", "XC7A35T"], "unknown device"),
     (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),
