@@ -11,7 +11,7 @@ __all__ = ["TOPS", "make_top", "verilog_of"]
 #: name -> (constructor taking PcnnParams, one-line description)
 TOPS = {
     "pcnn": (PcnnEngine, "PCNN segmentation engine: depth stream -> (T, segment id) + summary"),
-    "neuron": (Neuron, "one neuron's update datapath (combinational)"),
+    "neuron": (Neuron, "one neuron's update datapath up to its left neighbour (5 stages)"),
 }
 
 
