@@ -14,8 +14,16 @@ import numpy as np
 from golden.params import DEFAULT, PcnnParams
 
 from .layouts import depth_in_layout, pcnn_out_layout, pcnn_summary_layout
-from .toolchain import BUILD, REPO, ToolError, config_hash, for_icarus, have_icarus, run_tool
-from .vsim import pack, unpack
+from .toolchain import (
+    BUILD,
+    ToolError,
+    config_hash,
+    design_sources,
+    for_icarus,
+    have_icarus,
+    run_tool,
+)
+from .vsim import pack, timeout_cycles, unpack, words_of
 
 __all__ = ["IcarusSim"]
 
@@ -122,9 +130,8 @@ class IcarusSim:
             raise ToolError("Icarus Verilog is not installed (Debian: apt-get install iverilog)")
         self.top = top
         self.params = params
-        srcs = sorted(Path(REPO / "hw").glob("*.py")) + sorted(Path(REPO / "golden").glob("*.py"))
         key = config_hash(top, repr(sorted(params.to_dict().items())), _TESTBENCH,
-                          shutil.which("iverilog"), *srcs)
+                          shutil.which("iverilog"), *design_sources())
         self.dir = BUILD / "icarus" / f"{top}-{key}"
         self.vvp = self.dir / "sim.vvp"
         self.build_seconds = 0.0
@@ -146,7 +153,7 @@ class IcarusSim:
             seed=0, max_cycles=None, vcd_file=None, **_):
         p = self.params
         if max_cycles is None:
-            max_cycles = (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
+            max_cycles = timeout_cycles(p, frames)
         words = pack(depth_in_layout, depth=depth, first=first, last=last)
         with tempfile.TemporaryDirectory(prefix="pcnnpose-") as tmp:
             tmp = Path(tmp)
@@ -170,10 +177,7 @@ class IcarusSim:
                 raise TimeoutError(f"only {got} of {frames} frames came out in {cycles} cycles")
             outs = [int(x, 16) for x in (tmp / "out.hex").read_text().split()]
             sums = [int(x, 16) for x in (tmp / "sum.hex").read_text().split()]
-        sum_words = (pcnn_summary_layout.size + 31) // 32
-        sw = np.array([[(s >> (32 * k)) & 0xFFFFFFFF for k in range(sum_words)] for s in sums],
-                      dtype=np.uint32).reshape(-1, sum_words)
         out = unpack(pcnn_out_layout(p), np.array(outs, dtype=np.uint64))
         info = {"cycles": int(cycles), "frames": int(got), "beats_out": len(outs),
                 "seconds": wall}
-        return out, unpack(pcnn_summary_layout, sw), info
+        return out, unpack(pcnn_summary_layout, words_of(pcnn_summary_layout, sums)), info

@@ -21,8 +21,8 @@ import sys
 from pathlib import Path
 
 __all__ = ["ToolError", "REPO", "BUILD", "verilator_bin_dir", "verilator_env",
-           "VERILATOR_ARGS", "have_icarus", "config_hash", "tool_path", "run_tool",
-           "using_env", "for_icarus"]
+           "VERILATOR_ARGS", "have_icarus", "config_hash", "design_sources", "tool_path",
+           "run_tool", "using_env", "for_icarus"]
 
 REPO = Path(__file__).resolve().parent.parent
 BUILD = Path(os.environ.get("PCNNPOSE_BUILD", REPO / "build"))
@@ -83,6 +83,11 @@ def tool_path(name):
         raise ToolError(f"{name} not found (it comes with the project's pip dependencies; "
                         "run `make venv`)")
     return found
+
+
+def design_sources():
+    """The Python files a generated design depends on (for build-cache keys)."""
+    return sorted((REPO / "hw").glob("*.py")) + sorted((REPO / "golden").glob("*.py"))
 
 
 def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):

@@ -14,16 +14,16 @@ from golden.params import DEFAULT, PcnnParams
 from .layouts import depth_in_layout, field_offsets, pcnn_out_layout, pcnn_summary_layout
 from .toolchain import (
     BUILD,
-    REPO,
     VERILATOR_ARGS,
     ToolError,
     config_hash,
+    design_sources,
     run_tool,
     verilator_bin_dir,
     verilator_env,
 )
 
-__all__ = ["VerilatorSim", "pack", "unpack"]
+__all__ = ["VerilatorSim", "pack", "unpack", "words_of", "timeout_cycles"]
 
 HARNESS = Path(__file__).resolve().parent / "harness.cpp"
 
@@ -61,10 +61,24 @@ def unpack(layout, words):
     return out
 
 
+def words_of(layout, values):
+    """Python ints (payloads wider than 64 bits) -> uint32 (n, k) little-endian word groups, the
+    form :func:`unpack` takes."""
+    k = (layout.size + 31) // 32
+    return np.array([[(v >> (32 * j)) & 0xFFFFFFFF for j in range(k)] for v in values],
+                    dtype=np.uint32).reshape(-1, k)
+
+
+def timeout_cycles(params, frames):
+    """A bound on the cycles ``frames`` frames can take, stalls included, for the backends'
+    timeouts: a hang shows as a TimeoutError, never as a simulation that runs forever."""
+    p = params
+    return (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
+
+
 def _sources_hash(params, top, trace):
-    srcs = sorted(Path(REPO / "hw").glob("*.py")) + sorted(Path(REPO / "golden").glob("*.py"))
     return config_hash(top, repr(sorted(params.to_dict().items())), str(trace), HARNESS,
-                       str(verilator_bin_dir()), *srcs)
+                       str(verilator_bin_dir()), *design_sources())
 
 
 def _check_lz4():
@@ -129,7 +143,7 @@ class VerilatorSim:
         """
         p = self.params
         if max_cycles is None:
-            max_cycles = (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
+            max_cycles = timeout_cycles(p, frames)
         words = pack(depth_in_layout, depth=depth, first=first, last=last).astype(np.uint32)
         with tempfile.TemporaryDirectory(prefix="pcnnpose-") as tmp:
             tmp = Path(tmp)

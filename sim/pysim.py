@@ -8,6 +8,7 @@ from amaranth.sim import Simulator
 
 from hw.layouts import pcnn_out_layout, pcnn_summary_layout
 from hw.tops import make_top
+from hw.vsim import timeout_cycles
 
 __all__ = ["AmaranthSim", "stall_pattern"]
 
@@ -32,7 +33,7 @@ class AmaranthSim:
             seed=0, max_cycles=None, vcd_file=None, **_):
         p = self.params
         if max_cycles is None:
-            max_cycles = (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
+            max_cycles = timeout_cycles(p, frames)
         dut = make_top(self.top, p)
         gaps = stall_pattern(seed * 3 + 1, in_gap)
         ostall = stall_pattern(seed * 3 + 2, out_stall)

@@ -17,7 +17,7 @@ from scenes import edge_frames, random_frames
 from golden import pcnn
 from golden.params import DEFAULT
 from hw.layouts import depth_in_layout, pcnn_out_layout, pcnn_summary_layout
-from hw.vsim import pack, unpack
+from hw.vsim import pack, unpack, words_of
 
 PARAMS = DEFAULT.replace(width=int(os.environ.get("PCNN_WIDTH", DEFAULT.width)),
                          height=int(os.environ.get("PCNN_HEIGHT", DEFAULT.height)))
@@ -83,10 +83,7 @@ def check(pixels, summaries, frames, flags=None):
     """Checker: every output against the model."""
     p = PARAMS
     out = unpack(pcnn_out_layout(p), np.array(pixels, dtype=np.uint64))
-    sum_words = (pcnn_summary_layout.size + 31) // 32
-    words = np.array([[(s >> (32 * k)) & 0xFFFFFFFF for k in range(sum_words)]
-                      for s in summaries], dtype=np.uint32)
-    sums = unpack(pcnn_summary_layout, words)
+    sums = unpack(pcnn_summary_layout, words_of(pcnn_summary_layout, summaries))
     assert len(out["t"]) == len(frames) * p.pixels, "result pixel count"
     for k, d in enumerate(frames):
         sl = slice(k * p.pixels, (k + 1) * p.pixels)
