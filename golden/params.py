@@ -5,7 +5,7 @@ Nothing here imports Amaranth: the hardware reads these numbers, never the other
 
 from dataclasses import asdict, dataclass, fields
 
-__all__ = ["PcnnParams", "DEFAULT"]
+__all__ = ["PcnnParams", "DEFAULT", "DetectParams", "DETECT_DEFAULT"]
 
 
 def _bits(n):
@@ -116,3 +116,143 @@ class PcnnParams:
 
 
 DEFAULT = PcnnParams()
+
+
+@dataclass(frozen=True)
+class DetectParams:
+    """Constants of the detection stage: floor gate, temporal difference (DESIGN.md 3.1) and
+    person selection (3.3). The numbers were chosen on the paper preset's training clips only
+    (docs/detection.md). Every switch here exists in the golden model and in the hardware,
+    except ``rule = "paper"`` (the paper's own rule, kept in golden as the baseline).
+
+    Floor gate (``golden.floor``): ``floor`` holds one depth threshold per row (empty: off); a
+    pixel with ``depth >= floor[v]`` is on or within ``floor_mm`` of the floor and is set
+    invalid before anything else sees it.
+
+    Temporal difference, with ``Q(d) = qmax`` for invalid ``d`` (or ``d = 0``) else
+    ``min(d >> q, qmax - 1)``, ``qmax = 2**qbits - 1``::
+
+        raw  = |Q(D(t)) - Q(D(t-1))| > thr          (thr = 0: the paper's XOR of truncated depths)
+        raw &= flat_t                               (flat > 0: max - min of Q(D(t)) over the 3x3
+                                                     window, inside the frame, is <= flat)
+        raw &= flat_p | Q(D(t-1)) != qmax           (flat_prev: the same test on D(t-1), asked
+                                                     only of pixels that were invalid)
+        raw &= Q(D(t)) != qmax & Q(D(t-1)) != qmax  (only without invalid_far)
+        E = raw;  near = E & Q(D(t)) < Q(D(t-1));  gone = E & ~near
+
+    ``flat``: mixed ("flying") pixels flicker at every depth edge from frame to frame, so a change
+    counts only where frame t has a smooth surface. ``flat_prev``: dark or distant surfaces drop
+    in and out of validity; an invalid pixel counts as "nothing there before" only inside a
+    wholly invalid window. ``invalid_far``: an invalid pixel reads as the farthest depth, so a
+    person stepping in front of an out-of-range wall arrives.
+
+    Selection, per segment ``s`` of frame t's PCNN segmentation (firing time ``T[s]``):
+    ``size`` pixels, ``hit`` pixels in ``near``, ``gone`` pixels in ``gone`` (both saturating at
+    ``2**cbits - 1``), ``kept`` pixels inside the previous frame's person mask.
+
+    * seed:  ``hit >= min_overlap`` and (``seed_net``) ``hit > gone`` and
+      ``lo[T] <= size <= hi[T]``: the mover arrived here, and it is person-sized;
+    * carry: ``kept << carry_shift >= size`` and ``gone <= carry_gone`` and ``size <= hi[T]``:
+      mostly inside last frame's mask (a person who stopped moving stays found) but not
+      background the person has just uncovered (that appears by getting farther).
+
+    ``lo``/``hi`` are ``min_area_cm2``/``max_area_cm2`` (0: off) as pixel counts per firing
+    time, ``golden.select.area_bounds`` (``fxfy``: the focal lengths' product, pixels^2).
+    Segments are numbered in raster order of their first pixel; past ``max_segments - 1`` of
+    them a frame has ``overflow`` set and the rest are never the person (reported as segment
+    ``no_segment``).
+    """
+
+    q: int = 4
+    qbits: int = 9
+    thr: int = 24
+    flat: int = 24
+    flat_prev: bool = True
+    invalid_far: bool = True
+    min_overlap: int = 1
+    seed_net: bool = True
+    carry: bool = True
+    carry_shift: int = 1
+    carry_gone: int = 4
+    min_area_cm2: int = 300
+    max_area_cm2: int = 12000
+    fxfy: int = 50860
+    cbits: int = 8
+    max_segments: int = 1024
+    floor: tuple = ()
+    rule: str = "pixel"
+
+    _BOOLS = ("flat_prev", "invalid_far", "seed_net", "carry")
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in self._BOOLS:
+                if not isinstance(v, bool):
+                    raise TypeError(f"DetectParams.{f.name} must be a bool, not {v!r}")
+            elif f.name == "rule":
+                if v not in ("pixel", "paper"):
+                    raise ValueError(f"DetectParams.rule must be 'pixel' or 'paper', not {v!r}")
+            elif f.name == "floor":
+                if not isinstance(v, tuple) or not all(
+                        isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 0xFFFF
+                        for x in v):
+                    raise TypeError("DetectParams.floor must be a tuple of ints in 0..65535 "
+                                    "(one depth threshold per row), or ()")
+            elif not isinstance(v, int) or isinstance(v, bool):
+                raise TypeError(f"DetectParams.{f.name} must be an int, not {v!r}")
+        if not 0 <= self.q <= 15:
+            raise ValueError(f"q must be in 0..15, not {self.q}")
+        if not 2 <= self.qbits <= 16:
+            raise ValueError(f"qbits must be in 2..16, not {self.qbits}")
+        if not 0 <= self.thr < self.qmax:
+            raise ValueError(f"thr must be in 0..{self.qmax - 1}, not {self.thr}")
+        if not 0 <= self.flat < self.qmax:
+            raise ValueError(f"flat must be in 0..{self.qmax - 1}, not {self.flat}")
+        if not 1 <= self.cbits <= 16:
+            raise ValueError(f"cbits must be in 1..16, not {self.cbits}")
+        if not 1 <= self.min_overlap <= self.cmax:
+            raise ValueError(f"min_overlap must be in 1..{self.cmax}, not {self.min_overlap}")
+        if not 0 <= self.carry_gone <= self.cmax:
+            raise ValueError(f"carry_gone must be in 0..{self.cmax}, not {self.carry_gone}")
+        if not 0 <= self.carry_shift <= 8:
+            raise ValueError(f"carry_shift must be in 0..8, not {self.carry_shift}")
+        for name in ("min_area_cm2", "max_area_cm2"):
+            if not 0 <= getattr(self, name) < 1 << 20:
+                raise ValueError(f"{name} must be in 0..{(1 << 20) - 1}")
+        if self.fxfy < 1:
+            raise ValueError(f"fxfy must be >= 1, not {self.fxfy}")
+        if self.max_segments not in (256, 512, 1024, 2048, 4096):
+            raise ValueError(f"max_segments must be 256, 512, 1024, 2048 or 4096, not "
+                             f"{self.max_segments}")
+
+    @property
+    def qmax(self):
+        return (1 << self.qbits) - 1
+
+    @property
+    def cmax(self):
+        """Saturation value of the hit and gone counters."""
+        return (1 << self.cbits) - 1
+
+    @property
+    def id_bits(self):
+        return (self.max_segments - 1).bit_length()
+
+    def replace(self, **kw):
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        unknown = set(kw) - set(d)
+        if unknown:
+            raise TypeError(f"unknown DetectParams field(s): {', '.join(sorted(unknown))}")
+        d.update(kw)
+        if isinstance(d["floor"], list):
+            d["floor"] = tuple(int(x) for x in d["floor"])
+        return DetectParams(**d)
+
+    def to_dict(self):
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["floor"] = list(self.floor)
+        return d
+
+
+DETECT_DEFAULT = DetectParams()

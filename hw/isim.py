@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from golden.params import DEFAULT, PcnnParams
+from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
-from .layouts import depth_in_layout, pcnn_out_layout, pcnn_summary_layout
+from .layouts import depth_in_layout
 from .toolchain import (
     BUILD,
     ToolError,
@@ -125,12 +125,17 @@ def _threshold(prob):
 class IcarusSim:
     """A built Icarus model of ``top`` for ``params``; ``run`` as ``VerilatorSim.run``."""
 
-    def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, log=print, **_):
+    def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, dp=DETECT_DEFAULT, log=print,
+                 **_):
         if not have_icarus():
             raise ToolError("Icarus Verilog is not installed (Debian: apt-get install iverilog)")
+        from .tops import top_layouts
         self.top = top
         self.params = params
-        key = config_hash(top, repr(sorted(params.to_dict().items())), _TESTBENCH,
+        self.dp = dp
+        self.out_layout, self.sum_layout = top_layouts(top, params, dp)
+        key = config_hash(top, repr(sorted(params.to_dict().items())),
+                          repr(sorted(dp.to_dict().items())), _TESTBENCH,
                           shutil.which("iverilog"), *design_sources())
         self.dir = BUILD / "icarus" / f"{top}-{key}"
         self.vvp = self.dir / "sim.vvp"
@@ -141,10 +146,10 @@ class IcarusSim:
             self.dir.mkdir(parents=True, exist_ok=True)
             if log:
                 log(f"building Icarus model of '{top}' in {self.dir} (once per configuration)")
-            (self.dir / f"{top}.v").write_text(for_icarus(verilog_of(top, params)))
+            (self.dir / f"{top}.v").write_text(for_icarus(verilog_of(top, params, dp)))
             (self.dir / "tb.v").write_text(_TESTBENCH.format(
-                top=top, iw=depth_in_layout.size, ow=pcnn_out_layout(params).size,
-                sw=pcnn_summary_layout.size))
+                top=top, iw=depth_in_layout.size, ow=self.out_layout.size,
+                sw=self.sum_layout.size))
             run_tool(["iverilog", "-g2012", "-o", str(self.vvp), "tb.v", f"{top}.v"],
                      cwd=self.dir, log=self.dir / "build.log", what="iverilog")
             self.build_seconds = time.time() - t
@@ -177,7 +182,7 @@ class IcarusSim:
                 raise TimeoutError(f"only {got} of {frames} frames came out in {cycles} cycles")
             outs = [int(x, 16) for x in (tmp / "out.hex").read_text().split()]
             sums = [int(x, 16) for x in (tmp / "sum.hex").read_text().split()]
-        out = unpack(pcnn_out_layout(p), np.array(outs, dtype=np.uint64))
+        out = unpack(self.out_layout, np.array(outs, dtype=np.uint64))
         info = {"cycles": int(cycles), "frames": int(got), "beats_out": len(outs),
                 "seconds": wall}
-        return out, unpack(pcnn_summary_layout, words_of(pcnn_summary_layout, sums)), info
+        return out, unpack(self.sum_layout, words_of(self.sum_layout, sums)), info

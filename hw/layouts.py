@@ -9,7 +9,8 @@ from amaranth.lib import data
 from golden.params import PcnnParams
 
 __all__ = ["depth_in_layout", "pcnn_word_layout", "pcnn_out_layout", "pcnn_summary_layout",
-           "ramp_layout", "field_offsets"]
+           "ramp_layout", "field_offsets", "detect_out_layout", "diff_count_layout",
+           "detect_summary_layout"]
 
 
 #: One depth pixel of the input stream, raster order; ``first`` on pixel 0, ``last`` on the final.
@@ -59,3 +60,34 @@ pcnn_summary_layout = data.StructLayout({
 def field_offsets(layout):
     """``{name: (offset, width)}`` of a flat StructLayout, for host-side numpy (un)packing."""
     return {name: (f.offset, f.width) for name, f in layout}
+
+
+def detect_out_layout(params: PcnnParams):
+    """One pixel of the detection stage's result stream: firing time, segment id, person bit."""
+    return data.StructLayout({
+        "t": params.t_bits,
+        "seg": params.seg_bits,
+        "person": 1,
+        "first": 1,
+        "last": 1,
+    })
+
+
+#: The temporal difference's per-frame counts, handed to the selection stage.
+diff_count_layout = data.StructLayout({"near": 16, "far": 16})
+
+
+def detect_summary_layout(dp):
+    """Per-frame summary of the detection top: the PCNN summary, then the detection fields."""
+    fields = {name: f.shape for name, f in pcnn_summary_layout}
+    fields.update({
+        "fg_current": 1,    # the paper's foreground decision: D(t) nearer on most of E
+        "n_near": 16,       # E pixels where frame t is nearer
+        "n_far": 16,        # E pixels where frame t-1 is nearer
+        "person": 16,       # person pixels
+        "segments": dp.id_bits + 1,  # segments in the frame, counted up to max_segments
+        "overflow": 1,      # more than max_segments - 1 segments (the rest are not the person)
+        "d_cycles": 32,     # selection stage: cycles from its first input pixel to its last output
+        "d_stalls": 32,     # of those, cycles without input (collect) or with output held (emit)
+    })
+    return data.StructLayout(fields)

@@ -1,31 +1,88 @@
-"""Every top-level design by name, and its Verilog."""
+"""Every top-level design by name, its stream layouts, and its Verilog."""
 
 import os
+from dataclasses import dataclass
 
-from golden.params import DEFAULT, PcnnParams
+from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
-from .pcnn import Neuron, PcnnEngine
+from .layouts import (
+    detect_out_layout,
+    detect_summary_layout,
+    pcnn_out_layout,
+    pcnn_summary_layout,
+)
 
-__all__ = ["TOPS", "make_top", "verilog_of"]
+__all__ = ["TOPS", "Top", "make_top", "verilog_of", "top_layouts"]
 
-#: name -> (constructor taking PcnnParams, one-line description)
+
+@dataclass(frozen=True)
+class Top:
+    build: object           # (PcnnParams, DetectParams) -> Component
+    description: str
+    streams: bool = True    # the i / o / summary stream interface the simulators drive
+
+    def layouts(self, params, dp):
+        """``(out_layout, summary_layout)`` of a streaming top."""
+        raise NotImplementedError
+
+
+class _Pcnn(Top):
+    def layouts(self, params, dp):
+        return pcnn_out_layout(params), pcnn_summary_layout
+
+
+class _Detect(Top):
+    def layouts(self, params, dp):
+        return detect_out_layout(params), detect_summary_layout(dp)
+
+
+def _pcnn(params, dp):
+    from .pcnn import PcnnEngine
+    return PcnnEngine(params)
+
+
+def _neuron(params, dp):
+    from .pcnn import Neuron
+    return Neuron(params)
+
+
+def _detect(params, dp):
+    from .detect import Detector
+    return Detector(params, dp)
+
+
+#: name -> Top
 TOPS = {
-    "pcnn": (PcnnEngine, "PCNN segmentation engine: depth stream -> (T, segment id) + summary"),
-    "neuron": (Neuron, "one neuron's update datapath up to its left neighbour (5 stages)"),
+    "pcnn": _Pcnn(_pcnn, "PCNN segmentation engine: depth stream -> (T, segment id) + summary"),
+    "detect": _Detect(_detect, "floor gate + temporal difference + PCNN + person selection: "
+                      "depth stream -> (T, segment id, person bit) + summary"),
+    "neuron": Top(_neuron, "one neuron's update datapath up to its left neighbour (5 stages)",
+                  streams=False),
 }
 
 
-def make_top(name, params: PcnnParams = DEFAULT):
+def _top(name):
     try:
-        ctor, _ = TOPS[name]
+        return TOPS[name]
     except KeyError:
         raise ValueError(f"unknown top {name!r}; choose from {', '.join(TOPS)}") from None
-    return ctor(params)
 
 
-def verilog_of(name, params: PcnnParams = DEFAULT):
+def make_top(name, params: PcnnParams = DEFAULT, dp=DETECT_DEFAULT):
+    return _top(name).build(params, dp)
+
+
+def top_layouts(name, params: PcnnParams = DEFAULT, dp=DETECT_DEFAULT):
+    """``(out_layout, summary_layout)`` of streaming top ``name``."""
+    top = _top(name)
+    if not top.streams:
+        raise ValueError(f"top {name!r} has no stream interface to simulate")
+    return top.layouts(params, dp)
+
+
+def verilog_of(name, params: PcnnParams = DEFAULT, dp=DETECT_DEFAULT):
     """Verilog text of top ``name``; the module is called ``name``."""
     from amaranth.back import verilog
     # The bundled Yosys keeps the output independent of whatever yosys is on PATH.
     os.environ.setdefault("AMARANTH_USE_YOSYS", "builtin")
-    return verilog.convert(make_top(name, params), name=name, emit_src=False)
+    return verilog.convert(make_top(name, params, dp), name=name, emit_src=False)

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from golden.params import DEFAULT, PcnnParams
+from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
-from .layouts import depth_in_layout, field_offsets, pcnn_out_layout, pcnn_summary_layout
+from .layouts import depth_in_layout, field_offsets
 from .toolchain import (
     BUILD,
     VERILATOR_ARGS,
@@ -76,8 +76,9 @@ def timeout_cycles(params, frames):
     return (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
 
 
-def _sources_hash(params, top, trace):
-    return config_hash(top, repr(sorted(params.to_dict().items())), str(trace), HARNESS,
+def _sources_hash(params, dp, top, trace):
+    return config_hash(top, repr(sorted(params.to_dict().items())),
+                       repr(sorted(dp.to_dict().items())), str(trace), HARNESS,
                        str(verilator_bin_dir()), *design_sources())
 
 
@@ -97,14 +98,18 @@ class VerilatorSim:
     and summaries as NumPy arrays; see :meth:`run`.
     """
 
-    def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, trace=None, log=print):
+    def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, dp=DETECT_DEFAULT, trace=None,
+                 log=print):
         if trace not in (None, "fst", "vcd"):
             raise ValueError(f"trace must be None, 'fst' or 'vcd', not {trace!r}")
+        from .tops import top_layouts
         self.top = top
         self.params = params
+        self.dp = dp
+        self.out_layout, self.sum_layout = top_layouts(top, params, dp)
         self.trace = trace
         self._log = log
-        self.dir = BUILD / "verilator" / f"{top}-{_sources_hash(params, top, trace)}"
+        self.dir = BUILD / "verilator" / f"{top}-{_sources_hash(params, dp, top, trace)}"
         self.exe = self.dir / "obj" / "harness"
         self.build_seconds = 0.0
         if not self.exe.exists():
@@ -118,8 +123,8 @@ class VerilatorSim:
             self._log(f"building Verilator model of '{self.top}' in {self.dir} (once per "
                       "configuration)")
         v = self.dir / f"{self.top}.v"
-        v.write_text(verilog_of(self.top, self.params))
-        sum_words = (pcnn_summary_layout.size + 31) // 32
+        v.write_text(verilog_of(self.top, self.params, self.dp))
+        sum_words = (self.sum_layout.size + 31) // 32
         cmd = ["verilator", "--cc", "--exe", "--build", "-j", "2", "--prefix", "Vtop",
                "--top-module", self.top, *VERILATOR_ARGS, "-O3",
                "-CFLAGS", f"-O2 -DSUM_WORDS={sum_words}",
@@ -168,7 +173,7 @@ class VerilatorSim:
                                    f"{info['cycles']} cycles")
             outw = np.fromfile(tmp / "out.bin", dtype=np.uint64)
             sumw = np.fromfile(tmp / "sum.bin", dtype=np.uint32)
-        sum_words = (pcnn_summary_layout.size + 31) // 32
-        out = unpack(pcnn_out_layout(p), outw)
-        sums = unpack(pcnn_summary_layout, sumw.reshape(-1, sum_words))
+        sum_words = (self.sum_layout.size + 31) // 32
+        out = unpack(self.out_layout, outw)
+        sums = unpack(self.sum_layout, sumw.reshape(-1, sum_words))
         return out, sums, info

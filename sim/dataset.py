@@ -149,6 +149,7 @@ def clip_meta(spec: ClipSpec, data: dict) -> dict:
         "frames": int(data["depth"].shape[0]),
         "source": "synthetic " + scene.source, "subject": scene.shape.to_dict(),
         "scene_seed": spec.seed, "split": spec.split,
+        "lead_in": int(spec.extra.get("lead_in", 0)),
         "conditions": {
             "moved_furniture": scene.moving_piece is not None,
             "second_mover": scene.mover is not None,
@@ -208,10 +209,18 @@ _PAPER_PROCEDURAL = ("walk", "taiji", "two_arm", "arm_raise", "bend", "sit_down"
                      "lie_floor", "lie_down_slow", "fall", "fall", "stand")
 
 
-def paper_specs(seed: int, mocap_dir: Path, clips: int | None, frames: int | None
-                ) -> list[ClipSpec]:
+#: Frames rendered before the 10 frames of a paper-preset clip, so that the stages that keep
+#: state from frame to frame (detection: the previous frame and the carried person mask) start
+#: from a camera that has been running, as it would be in a room. ``meta["lead_in"]``.
+PAPER_LEAD_IN = 60
+
+
+def paper_specs(seed: int, mocap_dir: Path, clips: int | None, frames: int | None,
+                lead_in: int = PAPER_LEAD_IN) -> list[ClipSpec]:
     """150 clips x 10 frames: 120 training clips, 30 test clips. Test subjects and test BVH
-    files are disjoint from the training ones; about half the clips are motion capture."""
+    files are disjoint from the training ones; about half the clips are motion capture. Each
+    clip starts with ``lead_in`` more frames (2 s; ``meta["lead_in"]``) that the evaluations
+    run through but do not score."""
     files = bvh_files(mocap_dir)
     if len(files) < 2:
         raise ValueError(f"paper preset: needs at least 2 .bvh files in {mocap_dir} "
@@ -234,7 +243,7 @@ def paper_specs(seed: int, mocap_dir: Path, clips: int | None, frames: int | Non
         spec = ClipSpec(
             motion="bvh" if use_bvh else str(rng.choice(_PAPER_PROCEDURAL)),
             bvh=str(rng.choice(pool)) if use_bvh else None,
-            frames=n_frames, seed=seed * 100_000 + i,
+            frames=n_frames + lead_in, seed=seed * 100_000 + i, extra={"lead_in": lead_in},
             subject=subjects[int(rng.integers(len(subjects)))],
             clutter=int(rng.integers(2, 9)), moved_furniture=bool(rng.random() < 0.3),
             second_mover=bool(rng.random() < 0.25),
@@ -248,12 +257,15 @@ def resolve_mocap(mocap: str | None) -> Path:
 
 
 def build_specs(preset: str, seed: int, mocap: str | None, clips: int | None,
-                frames: int | None) -> tuple[list[ClipSpec], Path | None]:
+                frames: int | None, lead_in: int | None = None
+                ) -> tuple[list[ClipSpec], Path | None]:
     """The clip specs of a preset, and the mocap folder to read BVH files from (or None)."""
     if clips is not None and clips < 1:
         raise ValueError("render: --clips must be >= 1")
     if frames is not None and frames < 1:
         raise ValueError("render: --frames must be >= 1")
+    if lead_in is not None and lead_in < 0:
+        raise ValueError("render: --lead-in must be >= 0")
     mocap_dir = resolve_mocap(mocap)
     if preset == "demo":
         if not mocap_dir.is_dir():
@@ -270,7 +282,8 @@ def build_specs(preset: str, seed: int, mocap: str | None, clips: int | None,
         if not mocap_dir.is_dir():
             raise ValueError(f"paper preset: mocap folder {mocap_dir} not found; "
                              "set --mocap DIR or PCNNPOSE_MOCAP")
-        return paper_specs(seed, mocap_dir, clips, frames), mocap_dir
+        return paper_specs(seed, mocap_dir, clips, frames,
+                           PAPER_LEAD_IN if lead_in is None else lead_in), mocap_dir
     raise ValueError(f"render: unknown preset {preset!r} (demo or paper)")
 
 

@@ -487,19 +487,24 @@ def _bvh_joints(path: str):
 
 
 def bvh_motion(path, shape: BodyShape, n_frames: int, fps: float, rng: np.random.Generator,
-               start: float | None = None) -> Motion:
+               start: float | None = None, lead_in: int = 0) -> Motion:
     """``n_frames`` at ``fps`` from a BVH clip, scaled to the subject's height, starting at a
-    random time (or ``start`` seconds), moved so the first frame's hips are above the origin."""
+    random time (or ``start`` seconds), moved so the first frame's hips are above the origin.
+
+    The first ``lead_in`` of the frames come before ``start``; where the BVH clip has no motion
+    that early, they hold its first pose (the clip itself must cover the other frames)."""
     name, joints_all, frame_time, stand_height = _bvh_joints(str(Path(path).resolve()))
     n_src = joints_all.shape[0]
-    window = (n_frames - 1) / fps
+    lead_in = max(0, min(int(lead_in), n_frames - 1))
+    window = (n_frames - lead_in - 1) / fps
     duration = (n_src - 1) * frame_time
     if window > duration:
         raise ValueError(f"{name}: clip has {duration:.2f} s, {window:.2f} s requested")
     if start is None:
         start = _u(rng, 0.0, duration - window) if duration > window else 0.0
     ctx = int(round(LABEL_CONTEXT_S * fps))
-    t = np.clip(start + np.arange(-ctx, n_frames + ctx) / fps, 0.0, duration)
+    t = np.clip(start + np.arange(-ctx - lead_in, n_frames - lead_in + ctx) / fps, 0.0,
+                duration)
     f = t / frame_time
     i0 = np.clip(np.floor(f).astype(int), 0, n_src - 1)
     i1 = np.minimum(i0 + 1, n_src - 1)

@@ -6,8 +6,7 @@ import time
 import numpy as np
 from amaranth.sim import Simulator
 
-from hw.layouts import pcnn_out_layout, pcnn_summary_layout
-from hw.tops import make_top
+from hw.tops import make_top, top_layouts
 from hw.vsim import timeout_cycles
 
 __all__ = ["AmaranthSim", "stall_pattern"]
@@ -23,10 +22,12 @@ def stall_pattern(seed, prob, n=4096):
 class AmaranthSim:
     """Runs a fresh instance of ``top`` per call in ``amaranth.sim``."""
 
-    def __init__(self, top="pcnn", params=None, **_):
-        from golden.params import DEFAULT
+    def __init__(self, top="pcnn", params=None, *, dp=None, **_):
+        from golden.params import DEFAULT, DETECT_DEFAULT
         self.top = top
         self.params = DEFAULT if params is None else params
+        self.dp = DETECT_DEFAULT if dp is None else dp
+        self.out_layout, self.sum_layout = top_layouts(top, self.params, self.dp)
         self.build_seconds = 0.0
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,
@@ -34,12 +35,12 @@ class AmaranthSim:
         p = self.params
         if max_cycles is None:
             max_cycles = timeout_cycles(p, frames)
-        dut = make_top(self.top, p)
+        dut = make_top(self.top, p, self.dp)
         gaps = stall_pattern(seed * 3 + 1, in_gap)
         ostall = stall_pattern(seed * 3 + 2, out_stall)
         sstall = stall_pattern(seed * 3 + 3, sum_stall)
-        out_fields = [name for name, _ in pcnn_out_layout(p)]
-        sum_fields = [name for name, _ in pcnn_summary_layout]
+        out_fields = [name for name, _ in self.out_layout]
+        sum_fields = [name for name, _ in self.sum_layout]
         pixels, sums = [], []
         cycles = [0]
 

@@ -23,6 +23,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="demo: a few short clips; paper: 150 clips x 10 frames")
     parser.add_argument("--clips", type=int, default=None, help="number of clips")
     parser.add_argument("--frames", type=int, default=None, help="frames per clip")
+    parser.add_argument("--lead-in", type=int, default=None, help="paper preset: frames "
+                        "rendered before each clip's scored frames (default 60 = 2 s)")
     parser.add_argument("--mocap", default=None,
                         help="folder of BVH clips (default $PCNNPOSE_MOCAP or ../shared/mocap)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed")
@@ -38,7 +40,8 @@ def render(args) -> int:
     """Render a preset into ``args.out``: clip_NNN.npz, clip_NNN.png previews, index.json."""
     from tqdm import tqdm
 
-    specs, mocap_dir = build_specs(args.preset, args.seed, args.mocap, args.clips, args.frames)
+    specs, mocap_dir = build_specs(args.preset, args.seed, args.mocap, args.clips, args.frames,
+                                   getattr(args, "lead_in", None))
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -54,14 +57,17 @@ def render(args) -> int:
         clip = load_clip(path)
         write_view(clip, clip.frames // 2, out / f"clip_{i:03d}.png")
         index.append({"file": path.name, "split": spec.split, "frames": clip.frames,
+                      "lead_in": int(clip.meta.get("lead_in", 0)),
                       "source": clip.meta["source"], "subject": clip.meta["subject"]["subject"],
                       "postures": sorted(set(clip.posture.tolist()))})
     (out / "index.json").write_text(json.dumps({"preset": args.preset, "seed": args.seed,
                                                 "clips": index}, indent=1))
-    n_frames = sum(c["frames"] for c in index)
-    n_test = sum(c["frames"] for c in index if c["split"] == "test")
+    n_frames = sum(c["frames"] - c["lead_in"] for c in index)
+    n_test = sum(c["frames"] - c["lead_in"] for c in index if c["split"] == "test")
+    n_lead = sum(c["lead_in"] for c in index)
+    lead = f", plus {n_lead} lead-in frames" if n_lead else ""
     print(f"wrote {len(index)} clips, {n_frames} frames ({n_frames - n_test} train, "
-          f"{n_test} test) to {out}")
+          f"{n_test} test{lead}) to {out}")
     return 0
 
 

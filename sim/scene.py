@@ -236,7 +236,8 @@ def build_scene(spec: ClipSpec, mocap_dir: Path | None, n_frames: int) -> Scene:
         if spec.bvh is None or mocap_dir is None:
             raise ValueError("scene: a BVH motion needs a mocap folder and a file name")
         motion = bvh_motion(Path(mocap_dir) / spec.bvh, shape, n_frames, spec.fps, motion_rng,
-                            start=spec.extra.get("bvh_start"))
+                            start=spec.extra.get("bvh_start"),
+                            lead_in=int(spec.extra.get("lead_in", 0)))
     else:
         motion = procedural_motion(spec.motion, shape, n_frames, spec.fps, motion_rng)
     yaw, px, py = _place_person(motion, camera, rng, spec.facing, spec.extra.get("depth_m"))

@@ -1,0 +1,168 @@
+"""Golden model of person selection (DESIGN.md 3.3, paper eqs. 3-4). The specification.
+
+From frame t's PCNN segmentation and its temporal difference, pick the segments that are the
+person: those the mover arrived in (seeds), and those mostly inside the previous frame's person
+mask (carried). :func:`detect_clip` runs the whole detection stage (floor gate, PCNN, temporal
+difference, selection) over a clip. The rule is in :class:`golden.params.DetectParams`.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .floor import floor_gate
+from .params import DEFAULT, DETECT_DEFAULT
+from .tempdiff import TempDiff, tempdiff
+
+__all__ = ["Selection", "segment_counts", "band_depth_mm", "area_bounds", "compact_ids",
+           "select", "select_paper", "detect_clip", "gate"]
+
+
+@dataclass
+class Selection:
+    """The detection result of one frame."""
+
+    mask: np.ndarray            # person bit per pixel, bool (H, W)
+    seg: np.ndarray             # segment id per pixel as output (no_segment past max_segments)
+    foreground_current: bool    # the paper's foreground-frame decision (D(t) nearer on E)
+    n_near: int                 # E pixels where frame t is nearer
+    n_far: int                  # E pixels where frame t-1 is nearer
+    segments: int               # segments in the frame (counted up to max_segments)
+    overflow: bool              # more than max_segments - 1 segments
+    seeds: int                  # segments selected as seeds
+    carried: int                # segments selected only through the carried mask
+
+    @property
+    def person_pixels(self):
+        return int(self.mask.sum())
+
+
+def segment_counts(seg, weight, params=DEFAULT):
+    """Per-segment sums of ``weight`` (H, W) over the fired pixels, indexed by segment id (the
+    canonical id is a pixel index, so the table has ``params.pixels`` entries)."""
+    seg = np.asarray(seg).ravel()
+    ok = seg != params.no_segment
+    return np.bincount(seg[ok], weights=np.asarray(weight).ravel()[ok].astype(np.int64),
+                       minlength=params.pixels).astype(np.int64)
+
+
+def band_depth_mm(params=DEFAULT):
+    """Nominal depth (mm) of each firing time: where the ramp meets the stimulus half a step
+    above its threshold (``n_iter`` entries)."""
+    out = []
+    for n in range(params.n_iter):
+        s = min(255, params.theta(n) + params.delta // 2)
+        out.append(params.near_mm + ((255 - s) << params.shift) + (1 << params.shift) // 2)
+    return out
+
+
+def area_bounds(params=DEFAULT, dp=DETECT_DEFAULT):
+    """``(lo, hi)``: per firing time, the pixel counts of ``min_area_cm2`` and ``max_area_cm2``
+    (a pixel at depth Z covers Z^2 / (fx fy)); 0 / 65535 where a bound is off. Integers, the
+    same tables the hardware holds."""
+    lo, hi = [], []
+    for z in band_depth_mm(params):
+        px_cm2 = (z / 10.0) ** 2 / dp.fxfy
+        lo.append(min(65535, int(dp.min_area_cm2 / px_cm2)) if dp.min_area_cm2 else 0)
+        hi.append(min(65535, int(dp.max_area_cm2 / px_cm2)) if dp.max_area_cm2 else 65535)
+    return lo, hi
+
+
+def compact_ids(seg, params=DEFAULT, dp=DETECT_DEFAULT):
+    """``(cid, roots, overflow)``: each pixel's segment numbered in raster order of the segments'
+    first pixels (``-1`` where there is no segment or the segment is past ``max_segments - 1``),
+    the canonical id of each number, and whether segments were left out."""
+    seg = np.asarray(seg).ravel()
+    ok = seg != params.no_segment
+    roots = np.unique(seg[ok])              # canonical ids are first pixels: raster order
+    keep = roots[:dp.max_segments - 1]
+    lut = np.full(params.pixels, -1, dtype=np.int64)
+    lut[keep] = np.arange(keep.size)
+    cid = np.where(ok, lut[np.where(ok, seg, 0)], -1)
+    return cid.reshape(np.shape(seg)), keep, bool(roots.size > keep.size)
+
+
+def select(seg, t, td: TempDiff, prev_mask=None, params=DEFAULT, dp=DETECT_DEFAULT):
+    """Person mask of frame t from its segmentation ``seg``, firing times ``t`` and temporal
+    difference ``td``; ``prev_mask`` is the previous frame's mask (None: no previous frame)."""
+    if dp.rule != "pixel":
+        raise ValueError("select: rule 'paper' needs the previous segmentation; use select_paper")
+    shape = np.shape(seg)
+    cid, roots, overflow = compact_ids(seg, params, dp)
+    cid = cid.ravel()
+    ok = cid >= 0
+    n = roots.size
+    c = cid[ok]
+
+    def count(weight):
+        return np.bincount(c, weights=np.asarray(weight).ravel()[ok].astype(np.int64),
+                           minlength=n).astype(np.int64)
+
+    size = count(np.ones(cid.size, bool))
+    hit = np.minimum(count(td.near), dp.cmax)
+    gone = np.minimum(count(td.gone), dp.cmax)
+    seg_t = np.asarray(t).ravel()[roots] if n else np.zeros(0, dtype=np.int64)
+    lo, hi = (np.asarray(b, dtype=np.int64)[np.minimum(seg_t, params.n_iter - 1)]
+              for b in area_bounds(params, dp))
+    seed = (hit >= dp.min_overlap) & (size >= lo) & (size <= hi)
+    if dp.seed_net:
+        seed &= hit > gone
+    carried = np.zeros(n, dtype=bool)
+    if dp.carry and prev_mask is not None:
+        kept = count(prev_mask)
+        carried = ((kept << dp.carry_shift) >= size) & (gone <= dp.carry_gone) & (size <= hi)
+        carried &= ~seed
+    chosen = seed | carried
+    mask = np.zeros(cid.size, dtype=bool)
+    mask[ok] = chosen[c]
+    out_seg = np.full(cid.size, params.no_segment, dtype=np.int64)
+    out_seg[ok] = roots[c]
+    return Selection(mask.reshape(shape), out_seg.reshape(shape), td.foreground_is_current,
+                     td.n_near, td.n_far, min(n + int(overflow), dp.max_segments), overflow,
+                     int(seed.sum()), int(carried.sum()))
+
+
+def select_paper(seg, prev_seg, td: TempDiff, params=DEFAULT, dp=DETECT_DEFAULT):
+    """The paper's rule, the baseline: the foreground frame's segments that overlap E(t) by
+    ``min_overlap`` pixels. The mask is on frame t when ``foreground_current``, else on frame
+    t-1 (whose segmentation is ``prev_seg``)."""
+    fg = td.foreground_is_current or prev_seg is None
+    s = np.asarray(seg if fg else prev_seg)
+    ok = s != params.no_segment
+    chosen = segment_counts(s, td.e, params) >= dp.min_overlap
+    mask = ok & chosen[np.where(ok, s, 0)]
+    return Selection(mask, s, bool(fg), td.n_near, td.n_far, 0, False, int(chosen.sum()), 0)
+
+
+def gate(depth, dp=DETECT_DEFAULT):
+    """The floor gate over a frame or a clip (no-op when ``dp.floor`` is empty)."""
+    return floor_gate(depth, dp.floor) if dp.floor else np.asarray(depth)
+
+
+def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
+    """The detection stage over a clip ``depth (T, H, W)`` (raw camera frames): the list of
+    :class:`Selection`. The first frame has no previous frame, so its E is empty.
+
+    ``pcnn`` may pass precomputed ``(times, segs)`` of the gated frames
+    (``golden.pcnn.literal`` + ``segments``) to save time when sweeping selection parameters.
+    """
+    from .pcnn import literal, segments, stimulus
+
+    gated = gate(depth, dp)
+    out = []
+    prev_mask = prev_seg = None
+    for k in range(len(gated)):
+        if pcnn is not None:
+            t, seg = pcnn[0][k], pcnn[1][k]
+        else:
+            s = stimulus(gated[k], params)
+            t = literal(s, params)
+            seg = segments(t, s, params)
+        td = tempdiff(gated[k], gated[k - 1] if k else None, dp)
+        if dp.rule == "paper":
+            sel = select_paper(seg, prev_seg, td, params, dp)
+        else:
+            sel = select(seg, t, td, prev_mask, params, dp)
+        out.append(sel)
+        prev_mask, prev_seg = sel.mask, seg
+    return out

@@ -1,0 +1,592 @@
+"""The detection stage (DESIGN.md 3.1, 3.3; golden model: ``golden/tempdiff.py``,
+``golden/select.py``): floor gate and temporal difference at the input, person selection after
+the PCNN engine, and :class:`Detector`, the three joined.
+
+Dataflow of :class:`Detector`::
+
+    depth -> TempDiff --(gated depth)--> PcnnEngine --(t, seg)--> Select --> (t, seg, person)
+               |  E(t), near, gone per pixel; counts                 ^           + summary
+               +-----------------------------------------------------+
+
+The previous frame (``Q(D(t-1))``, ``qbits`` per pixel) lives in :class:`TempDiff`, the previous
+person mask and the per-segment tables in :class:`Select`; E is double-buffered by frame parity,
+so the temporal difference of frame t+1 can be written while frame t is still being selected.
+"""
+
+from amaranth.hdl import Array, Cat, Const, Module, Mux, Signal
+from amaranth.lib import data, stream, wiring
+from amaranth.lib.memory import Memory
+from amaranth.lib.wiring import In, Out
+
+from golden.params import DEFAULT, DETECT_DEFAULT, DetectParams
+from golden.select import area_bounds
+
+from .layouts import (
+    depth_in_layout,
+    detect_out_layout,
+    detect_summary_layout,
+    diff_count_layout,
+    pcnn_out_layout,
+    pcnn_summary_layout,
+)
+from .pcnn import BankedStore, DelayLine, PcnnEngine, check_params
+
+__all__ = ["TempDiff", "Select", "Detector", "check_detect", "flush_cycles"]
+
+
+def check_detect(component, params, dp):
+    check_params(component, params)
+    if not isinstance(dp, DetectParams):
+        component._MustUse__silence = True
+        raise TypeError(f"dp must be a DetectParams, not {dp!r}")
+    if dp.rule != "pixel":
+        component._MustUse__silence = True
+        raise ValueError("the hardware implements rule 'pixel'; 'paper' is the golden baseline")
+    if dp.floor and len(dp.floor) != params.height:
+        component._MustUse__silence = True
+        raise ValueError(f"floor table has {len(dp.floor)} rows, the frame {params.height}")
+    if params.pixels + params.width + 8 >= 1 << 16:
+        component._MustUse__silence = True
+        raise ValueError("frame too large for the detection stage's 16-bit counters")
+    return params, dp
+
+
+def flush_cycles(params):
+    """Advances :class:`TempDiff` runs after a frame's last pixel to finish its E map."""
+    return params.width + 4
+
+
+def _quantise(depth, dp):
+    """Amaranth expression of ``golden.tempdiff.quantise``."""
+    q = depth >> dp.q
+    return Mux(depth == 0, dp.qmax, Mux(q > dp.qmax - 1, dp.qmax - 1, q))
+
+
+def _max(a, b):
+    return Mux(a > b, a, b)
+
+
+def _min(a, b):
+    return Mux(a < b, a, b)
+
+
+class TempDiff(wiring.Component):
+    """Floor gate and temporal difference, on the way into the PCNN engine.
+
+    Every input beat passes through unchanged except that floor pixels read 0 (the gate,
+    ``dp.floor``); the engine cuts frames out of the stream by ``golden.pcnn.split_stream``'s
+    rule and so does this component, for itself: a short frame is padded with invalid pixels, a
+    long one cut. For each frame it computes ``E``/``near``/``gone`` per pixel through two 3x3
+    windows (one over ``Q(D(t))``, one over the stored ``Q(D(t-1))``) and writes them to ``e_*``
+    at address ``parity * pixels + index``; after a frame's last pixel it stalls its input for
+    ``flush_cycles`` advances to finish the map, then publishes the frame's ``counts[parity]``
+    and flips ``parity``. The first frame after reset has no previous frame: its E is empty.
+
+    Members
+    -------
+    i : In(stream.Signature(depth_in_layout))
+    o : Out(stream.Signature(depth_in_layout))
+        The gated beats, to the engine. ``o.valid`` follows ``i.valid``; ``i.ready`` follows
+        ``o.ready`` while the component is not padding or flushing.
+    e_en, e_addr, e_near, e_gone : Out
+        Writes of the E map (no backpressure: a memory's write port).
+    counts : Out(ArrayLayout(diff_count_layout, 2))
+        ``near``/``far`` E pixel counts of the last frame of each parity.
+    """
+
+    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT):
+        self._params, self._dp = check_detect(self, params, dp)
+        P = params.pixels
+        super().__init__({
+            "i": In(stream.Signature(depth_in_layout)),
+            "o": Out(stream.Signature(depth_in_layout)),
+            "e_en": Out(1), "e_addr": Out(range(2 * P)), "e_near": Out(1), "e_gone": Out(1),
+            "counts": Out(data.ArrayLayout(diff_count_layout, 2)),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        p, dp = self._params, self._dp
+        W, H, P = p.width, p.height, p.pixels
+        FL = flush_cycles(p)
+        qb = dp.qbits
+        jmax = P + FL + 2
+
+        m.submodules.store = store = Memory(shape=qb, depth=P, init=[])
+        rd = store.read_port()
+        wr = store.write_port()
+
+        # ---- framing (golden.pcnn.split_stream), the gate, and the advance source
+        WAIT, IN, PAD, FLUSH, END, PEND = range(6)
+        state = Signal(range(6))
+        pos = Signal(range(jmax))        # index of the next pixel into the window pipeline
+        px = Signal(range(W))
+        py = Signal(range(H + 4))
+        fl = Signal(range(FL + 1))
+        pend = Signal()
+        pend_depth = Signal(16)
+        pend_last = Signal()
+        parity = Signal()
+        have_prev = Signal()
+        n_near = Signal(16)
+        n_far = Signal(16)
+
+        taking = (state == WAIT) | (state == IN)
+        beat = depth_in_layout(self.i.payload)
+        row = Mux((state == WAIT) | beat.first, 0, py)
+        gated = Signal(16)
+        if dp.floor:
+            thr = Array([Const(v, 16) for v in dp.floor])[row[:max(1, (H - 1).bit_length())]]
+            m.d.comb += gated.eq(Mux(beat.depth >= thr, 0, beat.depth))
+        else:
+            m.d.comb += gated.eq(beat.depth)
+        acc = Signal()
+        m.d.comb += [
+            self.o.valid.eq(self.i.valid & taking),
+            self.o.p.depth.eq(gated), self.o.p.first.eq(beat.first),
+            self.o.p.last.eq(beat.last),
+            self.i.ready.eq(self.o.ready & taking),
+            acc.eq(self.i.valid & self.i.ready),
+        ]
+
+        adv = Signal()                   # a pixel (real, pad or flush) enters the pipeline
+        start = Signal()                 # ... and it is pixel 0 of a frame
+        a_depth = Signal(16)
+        with m.Switch(state):
+            with m.Case(WAIT):
+                with m.If(acc & beat.first):
+                    m.d.comb += [adv.eq(1), start.eq(1), a_depth.eq(gated)]
+                    m.d.sync += state.eq(Mux(beat.last, PAD if P > 1 else FLUSH, IN))
+            with m.Case(IN):
+                with m.If(acc & beat.first):
+                    m.d.sync += [pend.eq(1), pend_depth.eq(gated), pend_last.eq(beat.last),
+                                 state.eq(PAD)]
+                with m.Elif(acc):
+                    m.d.comb += [adv.eq(1), a_depth.eq(gated)]
+                    with m.If(beat.last & (pos != P - 1)):
+                        m.d.sync += state.eq(PAD)
+                    with m.Elif(pos == P - 1):
+                        m.d.sync += state.eq(FLUSH)
+            with m.Case(PAD):
+                m.d.comb += [adv.eq(1), a_depth.eq(0)]
+                with m.If(pos == P - 1):
+                    m.d.sync += state.eq(FLUSH)
+            with m.Case(FLUSH):
+                m.d.comb += [adv.eq(1), a_depth.eq(0)]
+                m.d.sync += fl.eq(fl + 1)
+                with m.If(fl == FL - 1):
+                    m.d.sync += [fl.eq(0), state.eq(END)]
+            with m.Case(END):
+                m.d.sync += [
+                    parity.eq(~parity), have_prev.eq(1), n_near.eq(0), n_far.eq(0),
+                    state.eq(Mux(pend, PEND, WAIT)),
+                ]
+                with m.Switch(parity):
+                    for k in range(2):
+                        with m.Case(k):
+                            m.d.sync += [self.counts[k].near.eq(n_near),
+                                         self.counts[k].far.eq(n_far)]
+            with m.Case(PEND):
+                m.d.comb += [adv.eq(1), start.eq(1), a_depth.eq(pend_depth)]
+                m.d.sync += [pend.eq(0),
+                             state.eq(Mux(pend_last, PAD if P > 1 else FLUSH, IN))]
+
+        a_j = Mux(start, 0, pos)
+        a_x = Mux(start, 0, px)
+        a_y = Mux(start, 0, py)
+        with m.If(adv):
+            m.d.sync += [pos.eq(a_j + 1), px.eq(Mux(a_x == W - 1, 0, a_x + 1)),
+                         py.eq(Mux(a_x == W - 1, a_y + 1, a_y))]
+
+        # ---- stage B: Q(D(t)) and the stored Q(D(t-1)) of the same pixel
+        a_q = _quantise(a_depth, dp)
+        a_real = a_j < P
+        b_q = Signal(qb)
+        b_j = Signal(range(jmax))
+        b_x = Signal(range(W))
+        b_y = Signal(range(H + 4))
+        b_real = Signal()
+        m.d.comb += [rd.addr.eq(Mux(a_real, a_j, 0)), rd.en.eq(adv)]
+        with m.If(adv):
+            m.d.sync += [b_q.eq(a_q), b_j.eq(a_j), b_x.eq(a_x), b_y.eq(a_y), b_real.eq(a_real)]
+        b_qp = rd.data
+        m.d.comb += [wr.addr.eq(b_j), wr.data.eq(b_q), wr.en.eq(adv & b_real)]
+
+        # ---- stage C: a column of each window (rows y-2, y-1, y at column x)
+        def lines(value, name):
+            l1 = DelayLine(qb, W)
+            l2 = DelayLine(qb, W)
+            m.submodules[name + "1"] = l1
+            m.submodules[name + "2"] = l2
+            m.d.comb += [l1.en.eq(adv), l1.i.eq(value), l2.en.eq(adv), l2.i.eq(l1.o)]
+            return l2.o, l1.o, value
+
+        def column(vals, name):
+            hi = Signal(qb, name=name + "_hi")
+            lo = Signal(qb, name=name + "_lo")
+            mid = Signal(qb, name=name + "_mid")
+            with m.If(adv):
+                m.d.sync += [hi.eq(_max(_max(vals[0], vals[1]), vals[2])),
+                             lo.eq(_min(_min(vals[0], vals[1]), vals[2])), mid.eq(vals[1])]
+            return hi, lo, mid
+
+        ct = column(lines(b_q, "lt"), "ct")
+        cp = column(lines(b_qp, "lp"), "cp")
+        c_j = Signal(range(jmax))
+        c_x = Signal(range(W))
+        c_y = Signal(range(H + 4))
+        with m.If(adv):
+            m.d.sync += [c_j.eq(b_j), c_x.eq(b_x), c_y.eq(b_y)]
+
+        # ---- stages D, E: the two columns before; the window is (E, D, C), its centre in D
+        def shift(col, name):
+            d = [Signal(qb, name=f"{name}_d{k}") for k in range(3)]
+            e = [Signal(qb, name=f"{name}_e{k}") for k in range(3)]
+            with m.If(adv):
+                m.d.sync += [d[k].eq(col[k]) for k in range(3)]
+                m.d.sync += [e[k].eq(d[k]) for k in range(3)]
+            return d, e
+
+        dt, et = shift(ct, "t")
+        dpv, ep = shift(cp, "p")
+
+        def flat_of(c, d, e):
+            hi = _max(_max(c[0], d[0]), e[0])
+            lo = _min(_min(c[1], d[1]), e[1])
+            return (hi - lo) <= dp.flat
+
+        # ---- stage F: the centre's tests, written on the next advance
+        f_flat_t = Signal()
+        f_flat_p = Signal()
+        f_qt = Signal(qb)
+        f_qp = Signal(qb)
+        f_inner = Signal()
+        f_wr = Signal()
+        f_c = Signal(range(P))
+        with m.If(adv):
+            m.d.sync += [
+                f_flat_t.eq(flat_of(ct, dt, et)), f_flat_p.eq(flat_of(cp, dpv, ep)),
+                f_qt.eq(dt[2]), f_qp.eq(dpv[2]),
+                f_inner.eq((c_x >= 2) & (c_x <= W - 1) & (c_y >= 2) & (c_y <= H - 1)),
+                f_wr.eq((c_j >= W + 1) & (c_j <= P + W)),
+                f_c.eq(c_j - (W + 1)),
+            ]
+        diff = Mux(f_qt > f_qp, f_qt - f_qp, f_qp - f_qt)
+        e = have_prev & (diff > dp.thr)
+        if dp.flat:
+            e = e & f_inner & f_flat_t
+            if dp.flat_prev:
+                e = e & (f_flat_p | (f_qp != dp.qmax))
+        if not dp.invalid_far:
+            e = e & (f_qt != dp.qmax) & (f_qp != dp.qmax)
+        e_s = Signal()
+        near = Signal()
+        m.d.comb += [
+            e_s.eq(e), near.eq(e & (f_qt < f_qp)),
+            self.e_en.eq(adv & f_wr),
+            self.e_addr.eq(Mux(parity, P, 0) + f_c),
+            self.e_near.eq(near), self.e_gone.eq(e_s & ~near),
+        ]
+        with m.If(adv & f_wr & e_s):
+            with m.If(near):
+                m.d.sync += n_near.eq(n_near + 1)
+            with m.Else():
+                m.d.sync += n_far.eq(n_far + 1)
+        return m
+
+
+class Select(wiring.Component):
+    """Person selection after the PCNN engine.
+
+    *Collect* (one pixel per cycle, never stalls the engine): each segment gets a number in
+    raster order of its first pixel (the canonical id is that pixel's index, so the first pixel
+    of a segment is the one with ``seg == index``), kept in a frame-sized map from canonical id
+    to number; a table indexed by number accumulates ``size``, ``kept`` (pixels in the previous
+    frame's person mask), ``hit`` and ``gone`` (from the E map of the frame's parity), with a
+    transparent read port so back-to-back updates of one segment need no forwarding. A
+    frame-sized buffer keeps each pixel's (number, firing time).
+
+    *Emit* (one pixel per cycle under full backpressure): the buffer is read back, each pixel's
+    segment decided from its table entry and its firing time's area bounds (golden
+    ``select``), the person bit written to the mask for the next frame, and ``(t, seg, person)``
+    sent; then the summary.
+
+    Members
+    -------
+    i : In(stream.Signature(pcnn_out_layout(params)))
+    pcnn_summary : In(stream.Signature(pcnn_summary_layout))
+    e_en, e_addr, e_near, e_gone, counts : In
+        From :class:`TempDiff`.
+    o : Out(stream.Signature(detect_out_layout(params)))
+    summary : Out(stream.Signature(detect_summary_layout(dp)))
+    """
+
+    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT):
+        self._params, self._dp = check_detect(self, params, dp)
+        P = params.pixels
+        super().__init__({
+            "i": In(stream.Signature(pcnn_out_layout(params))),
+            "pcnn_summary": In(stream.Signature(pcnn_summary_layout)),
+            "e_en": In(1), "e_addr": In(range(2 * P)), "e_near": In(1), "e_gone": In(1),
+            "counts": In(data.ArrayLayout(diff_count_layout, 2)),
+            "o": Out(stream.Signature(detect_out_layout(params))),
+            "summary": Out(stream.Signature(detect_summary_layout(dp))),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        p, dp = self._params, self._dp
+        P = p.pixels
+        ib = dp.id_bits
+        NONE = dp.max_segments - 1
+        cb = max(1, P.bit_length())
+        cm = dp.cmax
+        entry = data.StructLayout({"size": cb, "kept": cb, "hit": dp.cbits, "gone": dp.cbits})
+        cell = data.StructLayout({"cid": ib, "t": p.t_bits})
+        lo_tab, hi_tab = area_bounds(p, dp)
+
+        m.submodules.ebuf = ebuf = Memory(shape=2, depth=2 * P, init=[])
+        e_wr = ebuf.write_port()
+        e_rd = ebuf.read_port()
+        m.submodules.mask = mask = Memory(shape=1, depth=P, init=[])
+        pm_wr = mask.write_port()
+        pm_rd = mask.read_port()
+        m.submodules.map = idmap = BankedStore(ib, P)
+        m.submodules.cells = cells = BankedStore(cell, P)
+        m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
+        t_wr = table.write_port()
+        t_rd = table.read_port(transparent_for=(t_wr,))
+        m.submodules.roots = roots = Memory(shape=p.seg_bits, depth=dp.max_segments, init=[])
+        r_wr = roots.write_port()
+        r_rd = roots.read_port()
+
+        m.d.comb += [e_wr.addr.eq(self.e_addr), e_wr.data.eq(Cat(self.e_near, self.e_gone)),
+                     e_wr.en.eq(self.e_en)]
+
+        COLLECT, WAITSUM, EMIT, SUM = range(4)
+        state = Signal(range(4))
+        parity = Signal()
+        have_prev = Signal()
+        next_id = Signal(range(dp.max_segments + 1))
+        overflow = Signal()
+        person_n = Signal(16)
+        cycles = Signal(32)
+        stalls = Signal(32)
+        busy = Signal()                  # the frame has started (first pixel collected)
+        psum = Signal(pcnn_summary_layout)
+        sum_valid = Signal()
+        sum_data = Signal(detect_summary_layout(dp))
+
+        # ---- collect: S0 (input) .. S3 (number known) .. S4 (table update)
+        inp = pcnn_out_layout(p)(self.i.payload)
+        m.d.comb += self.i.ready.eq(state == COLLECT)
+        v0 = self.i.valid & self.i.ready
+        i0 = Signal(range(P))
+        with m.If(v0):
+            m.d.sync += i0.eq(Mux(inp.last, 0, i0 + 1))
+        stage = []
+        prev = dict(v=v0, i=i0, seg=inp.seg, t=inp.t, last=inp.last)
+        for k in range(1, 4):
+            cur = {
+                "v": Signal(name=f"s{k}_v"), "i": Signal(range(P), name=f"s{k}_i"),
+                "seg": Signal(p.seg_bits, name=f"s{k}_seg"), "t": Signal(p.t_bits, name=f"s{k}_t"),
+                "last": Signal(name=f"s{k}_last"),
+            }
+            m.d.sync += [cur[n].eq(prev[n]) for n in cur]
+            stage.append(cur)
+            prev = cur
+        s2, s3 = stage[1], stage[2]
+        collecting = state == COLLECT
+
+        # map reads at S0, E map and mask reads at S2, all with data at S3
+        m.d.comb += [
+            idmap.en.eq(1), idmap.r_addr.eq(Mux(inp.seg < P, inp.seg, 0)),
+            e_rd.addr.eq(Mux(parity, P, 0) + s2["i"]), e_rd.en.eq(1),
+        ]
+        root3 = s3["seg"] == s3["i"]
+        none3 = s3["seg"] == p.no_segment
+        # Roots numbered in the last four cycles: their map writes are not visible to the reads
+        # of the pixels just behind them.
+        hist = [(Signal(name=f"h{k}_v"), Signal(p.seg_bits, name=f"h{k}_idx"),
+                 Signal(ib, name=f"h{k}_cid")) for k in range(4)]
+        new_id = Mux(next_id < NONE, next_id, NONE)
+        looked = Signal(ib)
+        m.d.comb += looked.eq(idmap.r_data)
+        for hv, hidx, hcid in reversed(hist):   # the newest match wins
+            with m.If(hv & (hidx == s3["seg"])):
+                m.d.comb += looked.eq(hcid)
+        cid3 = Signal(ib)
+        m.d.comb += cid3.eq(Mux(root3, new_id, looked))
+        m.d.sync += [hist[0][0].eq(s3["v"] & root3), hist[0][1].eq(s3["i"]),
+                     hist[0][2].eq(new_id)]
+        m.d.sync += [hist[k][n].eq(hist[k - 1][n]) for k in range(1, 4) for n in range(3)]
+        upd3 = s3["v"] & ~none3 & (cid3 != NONE)
+        m.d.comb += [
+            idmap.w_addr.eq(s3["i"]), idmap.w_data.eq(new_id), idmap.w_en.eq(s3["v"] & root3),
+            cells.w_addr.eq(s3["i"]),
+            cells.w_data.eq(Cat(Mux(none3, NONE, cid3), s3["t"])),
+            cells.w_en.eq(s3["v"]),
+            r_wr.addr.eq(new_id), r_wr.data.eq(s3["i"]),
+            r_wr.en.eq(s3["v"] & root3 & (new_id != NONE)),
+        ]
+        with m.If(s3["v"] & root3 & (next_id != dp.max_segments)):
+            m.d.sync += next_id.eq(next_id + 1)
+        with m.If(s3["v"] & root3 & (next_id >= NONE)):
+            m.d.sync += overflow.eq(1)
+
+        # S4: read-modify-write of the table entry
+        v4 = Signal()
+        upd4 = Signal()
+        root4 = Signal()
+        cid4 = Signal(ib)
+        near4 = Signal()
+        gone4 = Signal()
+        pm4 = Signal()
+        last4 = Signal()
+        en3 = e_rd.data
+        m.d.sync += [v4.eq(s3["v"]), upd4.eq(upd3), root4.eq(root3), cid4.eq(cid3),
+                     near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(pm_rd.data & have_prev),
+                     last4.eq(s3["v"] & s3["last"])]
+        old = entry(t_rd.data)
+        new = Signal(entry)
+
+        def sat(a, b):
+            return Mux(a == cm, cm, a + b)
+
+        with m.If(root4):
+            m.d.comb += [new.size.eq(1), new.kept.eq(pm4), new.hit.eq(near4),
+                         new.gone.eq(gone4)]
+        with m.Else():
+            m.d.comb += [new.size.eq(old.size + 1), new.kept.eq(old.kept + pm4),
+                         new.hit.eq(sat(old.hit, near4)), new.gone.eq(sat(old.gone, gone4))]
+        m.d.comb += [t_wr.addr.eq(cid4), t_wr.data.eq(new), t_wr.en.eq(upd4)]
+
+        # ---- emit: E0 (cell read) .. E3 (cell) .. E4 (entry, root) .. E5 (output register)
+        out_valid = Signal()
+        out = Signal(detect_out_layout(p))
+        eadv = Signal()
+        ei = Signal(range(P + 1))
+        ev = Signal(BankedStore.LATENCY)         # cell reads in flight, one bit per stage
+        ej = [Signal(range(P), name=f"ej{k}") for k in range(BankedStore.LATENCY)]
+        emitting = state == EMIT
+        m.d.comb += eadv.eq(emitting & (~out_valid | self.o.ready))
+        issue = eadv & (ei < P)
+        with m.If(eadv):
+            m.d.sync += [ev.eq(Cat(issue, ev[:-1])), ej[0].eq(ei)]
+            m.d.sync += [ej[k].eq(ej[k - 1]) for k in range(1, len(ej))]
+            with m.If(issue):
+                m.d.sync += ei.eq(ei + 1)
+        c3 = cell(cells.r_data)
+        e4_v = Signal()
+        e4_i = Signal(range(P))
+        e4_t = Signal(p.t_bits)
+        e4_none = Signal()
+        with m.If(eadv):
+            m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.t),
+                         e4_none.eq(c3.cid == NONE)]
+        got = entry(t_rd.data)
+        lo = Array([Const(v, cb + 1) for v in lo_tab])[e4_t]
+        hi = Array([Const(v, 17) for v in hi_tab])[e4_t]
+        seed = (got.hit >= dp.min_overlap) & (got.size >= lo) & (got.size <= hi)
+        if dp.seed_net:
+            seed = seed & (got.hit > got.gone)
+        person = seed
+        if dp.carry:
+            carry = (((got.kept << dp.carry_shift) >= got.size) & (got.gone <= dp.carry_gone)
+                     & (got.size <= hi))
+            person = person | carry
+        person4 = Signal()
+        m.d.comb += person4.eq(~e4_none & person)
+        with m.If(eadv):
+            m.d.sync += [
+                out_valid.eq(e4_v),
+                out.t.eq(e4_t), out.seg.eq(Mux(e4_none, p.no_segment, r_rd.data)),
+                out.person.eq(person4), out.first.eq(e4_i == 0), out.last.eq(e4_i == P - 1),
+            ]
+        with m.If(eadv & e4_v & person4):
+            m.d.sync += person_n.eq(person_n + 1)
+        m.d.comb += [
+            pm_wr.addr.eq(e4_i), pm_wr.data.eq(person4), pm_wr.en.eq(eadv & e4_v),
+            pm_rd.addr.eq(s2["i"]), pm_rd.en.eq(1),
+            self.o.valid.eq(out_valid), self.o.payload.eq(out),
+            cells.en.eq(eadv), cells.r_addr.eq(Mux(ei < P, ei, 0)),
+            r_rd.addr.eq(c3.cid), r_rd.en.eq(eadv),
+        ]
+        # The table's one read port: S3's number while collecting, E3's while emitting.
+        m.d.comb += [t_rd.addr.eq(Mux(emitting, c3.cid, cid3)),
+                     t_rd.en.eq(Mux(emitting, eadv, 1))]
+
+        # ---- control
+        m.d.comb += self.pcnn_summary.ready.eq(state == WAITSUM)
+        with m.If(busy):
+            m.d.sync += cycles.eq(cycles + 1)
+            with m.If((collecting & ~self.i.valid) | (emitting & out_valid & ~self.o.ready)):
+                m.d.sync += stalls.eq(stalls + 1)
+        with m.Switch(state):
+            with m.Case(COLLECT):
+                with m.If(v0 & ~busy):
+                    m.d.sync += [busy.eq(1), cycles.eq(1), stalls.eq(0)]
+                with m.If(v0 & inp.last):
+                    m.d.sync += state.eq(WAITSUM)
+            with m.Case(WAITSUM):
+                drained = ~stage[0]["v"] & ~stage[1]["v"] & ~stage[2]["v"] & ~v4
+                with m.If(self.pcnn_summary.valid & drained):
+                    m.d.sync += [psum.eq(self.pcnn_summary.payload), state.eq(EMIT),
+                                 ei.eq(0), ev.eq(0), out_valid.eq(0), person_n.eq(0)]
+                m.d.comb += self.pcnn_summary.ready.eq(drained)
+            with m.Case(EMIT):
+                with m.If(self.o.valid & self.o.ready & out.last):
+                    m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1)]
+                    cnt = self.counts[parity]
+                    fields = {name: psum[name] for name, _ in pcnn_summary_layout}
+                    fields.update({
+                        "fg_current": cnt.near >= cnt.far, "n_near": cnt.near,
+                        "n_far": cnt.far,
+                        "person": person_n,
+                        "segments": next_id, "overflow": overflow,
+                        "d_cycles": cycles + 1, "d_stalls": stalls,
+                    })
+                    m.d.sync += [sum_data[name].eq(v) for name, v in fields.items()]
+            with m.Case(SUM):
+                with m.If(self.summary.valid & self.summary.ready):
+                    m.d.sync += [sum_valid.eq(0), state.eq(COLLECT), parity.eq(~parity),
+                                 have_prev.eq(1), next_id.eq(0), overflow.eq(0)]
+        m.d.comb += [self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data)]
+        return m
+
+
+class Detector(wiring.Component):
+    """The detection top: depth stream in, per pixel ``(t, seg, person)`` and per frame the
+    PCNN and detection summary out (:class:`TempDiff` -> ``PcnnEngine`` -> :class:`Select`).
+
+    Members
+    -------
+    i : In(stream.Signature(depth_in_layout))
+    o : Out(stream.Signature(detect_out_layout(params)))
+    summary : Out(stream.Signature(detect_summary_layout(dp)))
+    """
+
+    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT):
+        self._params, self._dp = check_detect(self, params, dp)
+        super().__init__({
+            "i": In(stream.Signature(depth_in_layout)),
+            "o": Out(stream.Signature(detect_out_layout(params))),
+            "summary": Out(stream.Signature(detect_summary_layout(dp))),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        p, dp = self._params, self._dp
+        m.submodules.diff = diff = TempDiff(p, dp)
+        m.submodules.pcnn = eng = PcnnEngine(p)
+        m.submodules.select = sel = Select(p, dp)
+        wiring.connect(m, wiring.flipped(self.i), diff.i)
+        wiring.connect(m, diff.o, eng.i)
+        wiring.connect(m, eng.o, sel.i)
+        wiring.connect(m, eng.summary, sel.pcnn_summary)
+        wiring.connect(m, sel.o, wiring.flipped(self.o))
+        wiring.connect(m, sel.summary, wiring.flipped(self.summary))
+        m.d.comb += [sel.e_en.eq(diff.e_en), sel.e_addr.eq(diff.e_addr),
+                     sel.e_near.eq(diff.e_near), sel.e_gone.eq(diff.e_gone),
+                     sel.counts.eq(diff.counts)]
+        return m
