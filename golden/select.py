@@ -15,7 +15,7 @@ from .params import DEFAULT, DETECT_DEFAULT
 from .tempdiff import TempDiff, tempdiff
 
 __all__ = ["Selection", "segment_counts", "band_depth_mm", "area_bounds", "compact_ids",
-           "select", "select_paper", "detect_clip", "gate"]
+           "select", "select_paper", "detect_clip", "gate", "select_cycles"]
 
 
 @dataclass
@@ -166,3 +166,10 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
         out.append(sel)
         prev_mask, prev_seg = sel.mask, seg
     return out
+
+
+def select_cycles(params=DEFAULT):
+    """Busy cycles of the hardware's selection stage per frame (``d_cycles - d_stalls``): one
+    pixel per cycle collected, 4 pipeline cycles and a 1-cycle hand-over of the PCNN summary,
+    one pixel per cycle emitted after a 5-cycle read pipeline."""
+    return 2 * params.pixels + 10

@@ -542,7 +542,7 @@ class Select(wiring.Component):
                     fields.update({
                         "fg_current": cnt.near >= cnt.far, "n_near": cnt.near,
                         "n_far": cnt.far,
-                        "person": person_n,
+                        "person_pixels": person_n,
                         "segments": next_id, "overflow": overflow,
                         "d_cycles": cycles + 1, "d_stalls": stalls,
                     })

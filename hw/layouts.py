@@ -84,7 +84,7 @@ def detect_summary_layout(dp):
         "fg_current": 1,    # the paper's foreground decision: D(t) nearer on most of E
         "n_near": 16,       # E pixels where frame t is nearer
         "n_far": 16,        # E pixels where frame t-1 is nearer
-        "person": 16,       # person pixels
+        "person_pixels": 16,  # person pixels
         "segments": dp.id_bits + 1,  # segments in the frame, counted up to max_segments
         "overflow": 1,      # more than max_segments - 1 segments (the rest are not the person)
         "d_cycles": 32,     # selection stage: cycles from its first input pixel to its last output

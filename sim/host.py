@@ -1,15 +1,20 @@
 """The host driver: streams frames through a simulator of the generated hardware, runs the golden
-model on the same frames, and diffs every output.
+model on the same frames, and diffs every output, stage by stage.
 
 Example::
 
+    from sim.dataset import load_clip
+    from sim.evaluate import clip_detect_params
     from sim.host import Host
-    from sim.standin import standin_clip
 
-    host = Host(simulator="verilator")          # builds the model once per configuration
-    report = host.run(standin_clip(frames=4))   # also Host("icarus"), Host("amaranth")
-    print(report.text())                        # mismatches, cycles, sweeps, speed
+    clip = load_clip("build/demo/clip_000.npz")
+    dp = clip_detect_params(clip, DETECT_DEFAULT)   # the floor table of this camera mounting
+    host = Host("verilator", top="detect", dp=dp)  # builds the model once per configuration
+    report = host.run(clip.depth[:4])             # also Host("icarus"), Host("amaranth")
+    print(report.text())                          # mismatches per stage, cycles, speed
     assert report.mismatches == 0
+
+``top="pcnn"`` runs the PCNN engine alone.
 """
 
 import time
@@ -18,12 +23,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from golden import pcnn
-from golden.params import DEFAULT, PcnnParams
+from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
-__all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "SIMULATORS"]
+__all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "SIMULATORS",
+           "STAGES"]
 
 SIMULATORS = ("verilator", "icarus", "amaranth")
-STAGES = ("pcnn",)
+#: top -> the stages it contains, in pipeline order
+STAGES = {"pcnn": ("pcnn",), "detect": ("pcnn", "detect")}
 
 
 def beats_of(frames):
@@ -41,13 +48,15 @@ def beats_of(frames):
 
 
 def split_results(out, sums, params):
-    """Cut the result stream into frames: a list of dicts with ``t``, ``seg`` (H, W) and the
-    summary fields. Framing errors of the output stream (markers in the wrong place, a missing
-    pixel) raise ``AssertionError``: they are hardware bugs, not data."""
+    """Cut the result stream into frames: a list of dicts with the per-pixel fields as (H, W)
+    arrays (``t``, ``seg``, and ``person`` for the detection top) and the summary fields.
+    Framing errors of the output stream (markers in the wrong place, a missing pixel) raise
+    ``AssertionError``: they are hardware bugs, not data."""
     p = params
     n = len(sums["sweeps"])
     if len(out["t"]) != n * p.pixels:
         raise AssertionError(f"{len(out['t'])} result pixels for {n} frames of {p.pixels}")
+    pixel_fields = [f for f in out if f not in ("first", "last")]
     frames = []
     for k in range(n):
         sl = slice(k * p.pixels, (k + 1) * p.pixels)
@@ -55,8 +64,8 @@ def split_results(out, sums, params):
         if first[0] != 1 or first.sum() != 1 or last[-1] != 1 or last.sum() != 1:
             raise AssertionError(f"frame {k}: first/last markers misplaced in the result stream")
         fr = {name: int(col[k]) for name, col in sums.items()}
-        fr["t"] = out["t"][sl].reshape(p.height, p.width)
-        fr["seg"] = out["seg"][sl].reshape(p.height, p.width)
+        for f in pixel_fields:
+            fr[f] = out[f][sl].reshape(p.height, p.width)
         frames.append(fr)
     return frames
 
@@ -82,10 +91,15 @@ class Report:
     golden_seconds: float
     build_seconds: float
     sim_cycles: int
+    top: str = "pcnn"
+
+    @property
+    def stages(self):
+        return STAGES[self.top]
 
     @property
     def mismatches_by_stage(self):
-        return {s: sum(f.mismatches[s] for f in self.frames) for s in STAGES}
+        return {s: sum(f.mismatches[s] for f in self.frames) for s in self.stages}
 
     @property
     def mismatches(self):
@@ -96,15 +110,25 @@ class Report:
         keys = list(self.frames[0].cycles) if self.frames else ["total"]
         return {k: max(f.cycles[k] for f in self.frames) for k in keys}
 
+    @property
+    def interval_cycles(self):
+        """Sustained cycles per frame of the whole run (all stages overlapped, the last frame's
+        drain included)."""
+        return self.sim_cycles / len(self.frames) if self.frames else 0
+
     def to_json(self):
         n = len(self.frames)
         return {
+            "top": self.top,
+            "stages": list(self.stages),
             "frames": n,
             "mismatches": self.mismatches,
             "mismatches_by_stage": self.mismatches_by_stage,
             "cycles_per_frame": self.cycles_per_frame,
             "cycles_per_pixel": {k: round(v / self.params.pixels, 3)
                                  for k, v in self.cycles_per_frame.items()},
+            "interval_cycles": round(self.interval_cycles, 1),
+            "interval_cycles_per_pixel": round(self.interval_cycles / self.params.pixels, 3),
             "sweeps": [f.sweeps for f in self.frames],
             "converged": [f.converged for f in self.frames],
             "simulator": self.simulator,
@@ -121,24 +145,30 @@ class Report:
     def text(self):
         j = self.to_json()
         p = self.params
+        stages = self.stages
+        head = "  ".join(f"{s + ' cyc':>10}" for s in stages)
         lines = [
             f"pcnnpose sim: {j['frames']} frame(s) of {p.width}x{p.height} through "
-            f"{self.simulator}, compared with the golden model",
+            f"{self.simulator} ({', '.join(stages)}), compared with the golden model",
             "",
-            f"{'frame':>5}  {'sweeps':>6}  {'conv':>4}  {'cycles':>8}  {'cyc/px':>6}  "
-            f"{'stalls':>6}  mismatches",
+            f"{'frame':>5}  {'sweeps':>6}  {'conv':>4}  {head}  {'cyc/px':>6}  {'stalls':>6}  "
+            + ("person  " if "detect" in stages else "") + "mismatches",
         ]
         for f in self.frames:
             mm = ", ".join(f"{s}={v}" for s, v in f.mismatches.items())
+            cyc = "  ".join(f"{f.cycles[s]:>10}" for s in stages)
+            person = f"{f.hw['person'].sum():>6}  " if "detect" in stages else ""
             lines.append(f"{f.index:>5}  {f.sweeps:>6}  {'yes' if f.converged else 'NO':>4}  "
-                         f"{f.cycles['total']:>8}  {f.cycles['total'] / p.pixels:>6.2f}  "
-                         f"{f.stalls:>6}  {mm}")
+                         f"{cyc}  {f.cycles['total'] / p.pixels:>6.2f}  {f.stalls:>6}  "
+                         f"{person}{mm}")
         lines += [
             "",
             f"mismatches: {j['mismatches']} ("
             + ", ".join(f"{k} {v}" for k, v in j["mismatches_by_stage"].items()) + ")",
-            f"cycles per frame (max): {j['cycles_per_frame']['total']} = "
-            f"{j['cycles_per_pixel']['total']} cycles/pixel",
+            f"cycles per frame (max, the PCNN engine is the bottleneck stage): "
+            f"{j['cycles_per_frame']['total']} = {j['cycles_per_pixel']['total']} cycles/pixel",
+            f"sustained interval over the run (every stage overlapped, drain included): "
+            f"{j['interval_cycles']} cycles/frame = {j['interval_cycles_per_pixel']} cycles/pixel",
             f"simulation: {j['sim_seconds']} s for {j['frames']} frame(s) = "
             f"{j['sim_frames_per_s']} frames/s ({j['sim_cycles_per_s']} cycles/s); "
             f"golden {j['golden_seconds']} s",
@@ -154,26 +184,32 @@ class Host:
     ----------
     simulator : "verilator" | "icarus" | "amaranth"
     params : PcnnParams
+    top : "detect" (floor gate, temporal difference, PCNN, selection) or "pcnn"
+    dp : DetectParams of the detection top (its floor table is a build constant)
     log : callable for progress lines, or None
     trace : None, "fst" or "vcd": build the Verilator model with tracing (for ``waves``)
     """
 
-    def __init__(self, simulator="verilator", params: PcnnParams = DEFAULT, *, log=print,
-                 trace=None):
+    def __init__(self, simulator="verilator", params: PcnnParams = DEFAULT, *, top="pcnn",
+                 dp=DETECT_DEFAULT, log=print, trace=None):
         if simulator not in SIMULATORS:
             raise ValueError(f"unknown simulator {simulator!r}; choose from "
                              f"{', '.join(SIMULATORS)}")
+        if top not in STAGES:
+            raise ValueError(f"unknown top {top!r}; choose from {', '.join(STAGES)}")
         self.simulator = simulator
         self.params = params
+        self.top = top
+        self.dp = dp
         if simulator == "verilator":
             from hw.vsim import VerilatorSim
-            self.backend = VerilatorSim("pcnn", params, trace=trace, log=log)
+            self.backend = VerilatorSim(top, params, dp=dp, trace=trace, log=log)
         elif simulator == "icarus":
             from hw.isim import IcarusSim
-            self.backend = IcarusSim("pcnn", params, log=log)
+            self.backend = IcarusSim(top, params, dp=dp, log=log)
         else:
             from .pysim import AmaranthSim
-            self.backend = AmaranthSim("pcnn", params)
+            self.backend = AmaranthSim(top, params, dp=dp)
 
     def run(self, frames, *, in_gap=0.0, out_stall=0.0, seed=0, waves=None):
         frames = [pcnn.check_depth(np.asarray(f), self.params) for f in frames]
@@ -188,20 +224,43 @@ class Host:
                                            out_stall=out_stall, seed=seed, **kw)
         hw = split_results(out, sums, p)
         t = time.time()
-        refs = [pcnn.ref_pcnn(f, p) for f in frames]
+        if self.top == "detect":
+            from golden.select import detect_clip, gate, select_cycles
+            gated = gate(np.stack(frames), self.dp)
+            refs = [pcnn.ref_pcnn(f, p) for f in gated]
+            sels = detect_clip(np.stack(frames), p, self.dp,
+                               pcnn=([r.t for r in refs], [r.seg for r in refs]))
+        else:
+            refs = [pcnn.ref_pcnn(f, p) for f in frames]
+            sels = [None] * len(refs)
         golden_seconds = time.time() - t
         reports = []
-        for k, (h, r) in enumerate(zip(hw, refs)):
-            mm = int((h["t"] != r.t).sum() + (h["seg"] != r.seg).sum())
+        for k, (h, r, sel) in enumerate(zip(hw, refs, sels)):
+            mm = int((h["t"] != r.t).sum())
             mm += int(h["sweeps"] != r.sweeps) + int(h["converged"] != int(r.converged))
             mm += int(h["cycles"] - h["stalls"] != r.cycles)
             mm += int(h["short"] != 0) + int(h["long"] != 0) + int(h["dropped"] != 0)
             busy = h["cycles"] - h["stalls"]
-            reports.append(FrameReport(index=k, mismatches={"pcnn": mm},
-                                       cycles={"pcnn": busy, "total": busy},
+            mism = {"pcnn": mm}
+            cycles = {"pcnn": busy, "total": busy}
+            if sel is None:
+                mism["pcnn"] += int((h["seg"] != r.seg).sum())
+            else:
+                # Segment ids past max_segments come out as no_segment (sel.seg has that rule).
+                mism["pcnn"] += int((h["seg"] != sel.seg).sum())
+                dm = int((h["person"].astype(bool) != sel.mask).sum())
+                dm += int(h["n_near"] != sel.n_near) + int(h["n_far"] != sel.n_far)
+                dm += int(h["fg_current"] != int(sel.foreground_current))
+                dm += int(h["person_pixels"] != sel.person_pixels)
+                dm += int(h["segments"] != sel.segments) + int(h["overflow"] != sel.overflow)
+                dbusy = h["d_cycles"] - h["d_stalls"]
+                dm += int(dbusy != select_cycles(p))
+                mism["detect"] = dm
+                cycles["detect"] = dbusy
+            reports.append(FrameReport(index=k, mismatches=mism, cycles=cycles,
                                        sweeps=h["sweeps"], converged=bool(h["converged"]),
-                                       stalls=h["stalls"], hw=h, ref=r))
+                                       stalls=h["stalls"], hw=h, ref=(r, sel)))
         return Report(simulator=self.simulator, params=p, frames=reports,
                       sim_seconds=info["seconds"], golden_seconds=golden_seconds,
                       build_seconds=getattr(self.backend, "build_seconds", 0.0),
-                      sim_cycles=info["cycles"])
+                      sim_cycles=info["cycles"], top=self.top)

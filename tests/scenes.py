@@ -4,7 +4,8 @@ import numpy as np
 
 from golden.params import DEFAULT
 
-__all__ = ["depth_of_stimulus", "spiral_path", "spiral_frame", "edge_frames", "random_frames"]
+__all__ = ["depth_of_stimulus", "spiral_path", "spiral_frame", "edge_frames", "random_frames",
+           "mover_frames"]
 
 
 def depth_of_stimulus(s, params=DEFAULT):
@@ -90,5 +91,23 @@ def random_frames(rng, n, h, w, invalid=0.08):
         d += rng.integers(0, 90, size=(h, w))
         d = np.clip(d, 1, 65535)
         d[rng.random((h, w)) < invalid] = 0
+        out.append(d.astype(np.uint16))
+    return out
+
+
+def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=None):
+    """A near block moving right in front of a noisy wall, over a sloping "floor" band at the
+    bottom, with invalid pixels sprinkled in: every detection case in a few frames (arrivals,
+    uncovered wall, flicker of validity, floor contact). The block stops moving from frame
+    ``still_from`` on (a person who stands still)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        d = np.full((h, w), 3000, np.int64) + rng.integers(-20, 20, (h, w))
+        d[h - floor_rows:, :] = 2000 + 40 * np.arange(floor_rows)[:, None]
+        kk = k if still_from is None else min(k, still_from)
+        x0 = 2 + step * kk
+        d[2:h - floor_rows + 1, x0:x0 + 5] = 1500 + rng.integers(-10, 10, (h - floor_rows - 1, 5))
+        d[rng.random((h, w)) < holes] = 0
         out.append(d.astype(np.uint16))
     return out
