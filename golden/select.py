@@ -15,7 +15,7 @@ from .params import DEFAULT, DETECT_DEFAULT
 from .tempdiff import TempDiff, tempdiff
 
 __all__ = ["Selection", "segment_counts", "band_depth_mm", "area_bounds", "compact_ids",
-           "select", "select_paper", "detect_clip", "gate", "select_cycles"]
+           "select", "select_paper", "detect_clip", "detect_stream", "gate", "select_cycles"]
 
 
 @dataclass
@@ -173,3 +173,19 @@ def select_cycles(params=DEFAULT):
     pixel per cycle collected, 4 pipeline cycles and a 1-cycle hand-over of the PCNN summary,
     one pixel per cycle emitted after a 5-cycle read pipeline."""
     return 2 * params.pixels + 10
+
+
+def detect_stream(depth, first, last, params=DEFAULT, dp=DETECT_DEFAULT):
+    """What the detection top must output for a stream of beats: ``(frames, pcnn, selections)``
+    with the frames as ``golden.pcnn.split_stream`` cuts them (the gate is per row of a frame,
+    so gating after cutting is the same), the PCNN result of each gated frame
+    (``golden.pcnn.ref_pcnn``, its sweep count and cycles included) and the detection result."""
+    from .pcnn import ref_pcnn, split_stream
+
+    frames = split_stream(depth, first, last, params)
+    if not frames:
+        return [], [], []
+    raw = np.stack([f.depth for f in frames])
+    refs = [ref_pcnn(g, params) for g in gate(raw, dp)]
+    sels = detect_clip(raw, params, dp, pcnn=([r.t for r in refs], [r.seg for r in refs]))
+    return frames, refs, sels

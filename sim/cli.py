@@ -52,12 +52,12 @@ def demo_clip():
 
 def _load_frames(args, params):
     """The frames to simulate: a clip file or folder, the rendered demo clip, or the built-in
-    stand-in scene."""
+    stand-in scene; and the clip (None for the stand-in)."""
     import numpy as np
     if args.standin or (args.clip is None and (params.width, params.height) != (176, 144)):
         from .standin import standin_clip
         frames = standin_clip(args.frames, params.width, params.height, seed=args.seed)
-        return frames, f"built-in stand-in scene (seed {args.seed})"
+        return frames, f"built-in stand-in scene (seed {args.seed})", None
     from .dataset import load_clip
     clip = load_clip(args.clip if args.clip is not None else demo_clip())
     depth = np.asarray(clip.depth)
@@ -69,18 +69,36 @@ def _load_frames(args, params):
                          "(use --width/--height)")
     if args.frames > depth.shape[0]:
         print(f"note: the clip has {depth.shape[0]} frames; simulating all of them")
-    return depth[:args.frames], str(args.clip or demo_clip())
+    return depth[:args.frames], str(args.clip or demo_clip()), clip
+
+
+def nominal_detect_params(params):
+    """Detection constants for builds without a clip (Verilog, synthesis): the floor table of a
+    nominal mounting (1.2 m high, pitched down 8 degrees) at the default geometry."""
+    from golden.floor import FLOOR_MM, floor_rows
+    from golden.params import DETECT_DEFAULT
+
+    from .camera import Intrinsics
+    if (params.width, params.height) != (176, 144):
+        return DETECT_DEFAULT
+    i = Intrinsics()
+    return DETECT_DEFAULT.replace(floor=tuple(int(x) for x in floor_rows(
+        1.2, 8.0, i.fy, i.cy, i.height, FLOOR_MM)))
 
 
 def cmd_sim(args):
+    from golden.params import DETECT_DEFAULT
     from golden.pcnn import FrameError
 
     from .host import Host
     params = _params(args)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    unknown = [s for s in stages if s != "pcnn"]
+    known = ("pcnn", "detect")
+    unknown = [s for s in stages if s not in known]
     if unknown:
-        raise UsageError(f"stage(s) not built yet: {', '.join(unknown)} (available: pcnn)")
+        raise UsageError(f"stage(s) not built yet: {', '.join(unknown)} (available: "
+                         f"{', '.join(known)})")
+    top = "detect" if "detect" in stages else "pcnn"
     if args.frames < 1:
         raise UsageError("--frames must be >= 1")
     trace = None
@@ -90,10 +108,16 @@ def cmd_sim(args):
             raise UsageError(f"{args.simulator} writes VCD: give --waves FILE.vcd")
     if not 0 <= args.in_gap < 1 or not 0 <= args.out_stall < 1:
         raise UsageError("--in-gap and --out-stall are probabilities in [0, 1)")
-    frames, source = _load_frames(args, params)
+    frames, source, clip = _load_frames(args, params)
     print(f"frames: {len(frames)} from {source}")
+    dp = DETECT_DEFAULT
+    if top == "detect":
+        from .evaluate import clip_detect_params
+        dp = clip_detect_params(clip, dp) if clip is not None else dp
+        print("floor gate: " + ("on, from the clip's camera mounting" if dp.floor else
+                                "off (no camera mounting recorded)"))
     try:
-        host = Host(args.simulator, params, trace=trace)
+        host = Host(args.simulator, params, top=top, dp=dp, trace=trace)
         rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
                        waves=args.waves)
     except FrameError as e:
@@ -103,13 +127,16 @@ def cmd_sim(args):
         print(f"waves: {args.waves}")
     _write_json(args.json, rep.to_json())
     if args.images:
-        from .images import depth_rgb, labels_rgb, save_row
+        from .images import depth_rgb, labels_rgb, mask_over, save_row
         out = Path(args.images)
         for f in rep.frames:
-            save_row([depth_rgb(frames[f.index]),
-                      labels_rgb(f.hw["seg"], background=params.no_segment)],
-                     out / f"frame{f.index:03d}_pcnn.png")
-        print(f"images: {out}/frameNNN_pcnn.png (depth | segments)")
+            row = [depth_rgb(frames[f.index]),
+                   labels_rgb(f.hw["seg"], background=params.no_segment)]
+            if top == "detect":
+                row.append(mask_over(frames[f.index], f.hw["person"].astype(bool)))
+            save_row(row, out / f"frame{f.index:03d}_{top}.png")
+        what = "depth | segments" + (" | person mask" if top == "detect" else "")
+        print(f"images: {out}/frameNNN_{top}.png ({what})")
     return 0 if rep.mismatches == 0 else 1
 
 
@@ -124,8 +151,8 @@ def cmd_verilog(args):
     out.mkdir(parents=True, exist_ok=True)
     for name in names:
         path = out / f"{name}.v"
-        path.write_text(verilog_of(name, params))
-        print(f"wrote {path} ({TOPS[name][1]}, {params.width}x{params.height})")
+        path.write_text(verilog_of(name, params, nominal_detect_params(params)))
+        print(f"wrote {path} ({TOPS[name].description}, {params.width}x{params.height})")
     return 0
 
 
@@ -136,13 +163,70 @@ def cmd_synth(args):
         raise UsageError(f"unknown top {args.top!r}; choose from {', '.join(TOPS)}")
     if args.device not in DEVICES:
         raise UsageError(f"unknown device {args.device!r}; choose from {', '.join(DEVICES)}")
-    r = synthesize(args.top, _params(args), args.device, freq_mhz=args.freq)
+    params = _params(args)
+    r = synthesize(args.top, params, args.device, freq_mhz=args.freq,
+                   dp=nominal_detect_params(params))
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
           f"{r['brams']} BRAMs ({r['brams_pct']}%), {r['dsps']} DSPs, "
           f"Fmax {r['fmax_mhz']} MHz")
     print(f"yosys {r['yosys_seconds']} s, nextpnr {r['nextpnr_seconds']} s; reports in "
           f"{r['report_dir']}")
     _write_json(args.json, r)
+    return 0
+
+
+def _detect_overrides(pairs):
+    """``--set NAME=VALUE`` pairs -> DetectParams fields with the field's type."""
+    from dataclasses import fields
+
+    from golden.params import DETECT_DEFAULT, DetectParams
+    types = {f.name: type(getattr(DETECT_DEFAULT, f.name)) for f in fields(DetectParams)}
+    out = {}
+    for pair in pairs:
+        name, eq, value = pair.partition("=")
+        name = name.strip()
+        if not eq or name not in types or name == "floor":
+            raise UsageError(f"--set {pair!r}: expected NAME=VALUE with NAME one of "
+                             f"{', '.join(n for n in types if n != 'floor')}")
+        kind = types[name]
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                raise UsageError(f"--set {pair!r}: {name} takes true or false")
+            out[name] = value.lower() in ("true", "1", "yes", "on")
+        elif kind is int:
+            try:
+                out[name] = int(value)
+            except ValueError:
+                raise UsageError(f"--set {pair!r}: {name} takes an integer") from None
+        else:
+            out[name] = value
+    return out
+
+
+def cmd_eval(args):
+    from golden.params import DEFAULT, DETECT_DEFAULT
+
+    from .evaluate import clip_paths, detection_eval
+    split = None if args.split == "all" else args.split
+    try:
+        dp = DETECT_DEFAULT.replace(**_detect_overrides(args.set))
+    except (TypeError, ValueError) as e:
+        raise UsageError(f"--set: {e}") from None
+    clips = clip_paths(args.data, split)
+    print(f"eval detection: {len(clips)} clip(s) of split {args.split} from {args.data}")
+    res = detection_eval(clips, DEFAULT, dp, floor=not args.no_floor, progress=True)
+    res["task"] = "detection"
+    res["split"] = args.split
+    res["data"] = str(args.data)
+    px, fr = res["pixel"], res["frame"]
+    print(f"pixel: precision {px['precision']} recall {px['recall']} F1 {px['f1']}; frame "
+          f"(IoU >= 0.5): precision {fr['precision']} recall {fr['recall']}; "
+          f"{res['frames']} frames scored, {res['warmup_frames']} warm-up")
+    for name, c in res["conditions"].items():
+        print(f"  {name:>16}: pixel P {c['pixel']['precision']} R {c['pixel']['recall']}, "
+              f"frame P {c['frame']['precision']} R {c['frame']['recall']} "
+              f"({c['frames']} frames)")
+    _write_json(args.json, res)
     return 0
 
 
@@ -172,12 +256,14 @@ def build_parser():
     p.add_argument("--standin", action="store_true", help="use the built-in stand-in scene "
                    "instead of a clip (also the default for non-default --width/--height)")
     p.add_argument("--frames", type=int, default=4, help="frames to simulate (default 4)")
-    p.add_argument("--stages", default="pcnn", help="comma-separated stages (default pcnn)")
+    p.add_argument("--stages", default="pcnn,detect", help="comma-separated stages: pcnn, "
+                   "or pcnn,detect (default: the whole pipeline built so far)")
     p.add_argument("--simulator", choices=["verilator", "icarus", "amaranth"], default="verilator",
                    help="verilator (fast), icarus or amaranth (small frames)")
     _geometry(p)
     p.add_argument("--json", default=None, help="write the figures as JSON")
-    p.add_argument("--images", default=None, help="write PNGs of depth and segments here")
+    p.add_argument("--images", default=None, help="write PNGs of depth, segments and the "
+                   "person mask here")
     p.add_argument("--waves", default=None, help="dump a waveform of the run: FILE.fst (Verilator) "
                    "or FILE.vcd (Verilator or Amaranth)")
     p.add_argument("--in-gap", type=float, default=0.0, help="probability of an input gap "
@@ -200,6 +286,19 @@ def build_parser():
     _geometry(p)
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("eval", help="measure accuracy on rendered clips with ground truth")
+    p.add_argument("--task", required=True, choices=["detection"],
+                   help="detection: person mask precision/recall (docs/detection.md)")
+    p.add_argument("--data", required=True, help="folder of clips (pcnnpose render) or one clip")
+    p.add_argument("--split", default="test", help="clips of this split only: test "
+                   "(default, held-out subjects), train, or all")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a detection constant (golden.params.DetectParams), e.g. "
+                   "--set carry=false --set thr=0; repeatable")
+    p.add_argument("--no-floor", action="store_true", help="switch the floor gate off")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="measure golden, co-simulation and renderer speed")
     p.add_argument("--frames", type=int, default=8, help="frames per measurement (default 8)")

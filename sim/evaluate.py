@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from golden.floor import FLOOR_MM
+
 __all__ = ["IOU_FOUND", "MIN_PERSON", "DISTANCE_BANDS", "clip_paths", "Counts",
            "detection_eval", "segmentations"]
 
@@ -115,9 +117,10 @@ def clip_detect_params(clip, dp):
     return dp if rows is None else dp.replace(floor=tuple(int(x) for x in rows))
 
 
-def detection_eval(clips, params, dp, segs=None, progress=False):
+def detection_eval(clips, params, dp, segs=None, progress=False, floor=True):
     """Detection figures over ``clips`` [(path, Clip)]; ``segs`` optional {path: the
-    :func:`segmentations` of that clip's gated frames}. Each clip gets its own floor table."""
+    :func:`segmentations` of that clip's gated frames}. Each clip gets its own floor table
+    (``floor=False``: none)."""
     from golden.select import detect_clip
     t0 = time.perf_counter()
     total = Counts()
@@ -132,8 +135,8 @@ def detection_eval(clips, params, dp, segs=None, progress=False):
             raise ValueError(f"eval: {path} has frames {clip.depth.shape[2]}x"
                              f"{clip.depth.shape[1]}, parameters say {params.width}x"
                              f"{params.height}")
-        sel = detect_clip(clip.depth, params, clip_detect_params(clip, dp),
-                          pcnn=(segs or {}).get(path))
+        cdp = clip_detect_params(clip, dp) if floor else dp.replace(floor=())
+        sel = detect_clip(clip.depth, params, cdp, pcnn=(segs or {}).get(path))
         cond = clip.meta.get("conditions", {})
         names = [k for k in ("moved_furniture", "second_mover", "still_person") if cond.get(k)]
         names = names or ["plain"]
@@ -159,7 +162,8 @@ def detection_eval(clips, params, dp, segs=None, progress=False):
     out["rules"] = {"iou_found": IOU_FOUND, "min_person_pixels": MIN_PERSON,
                     "not_scored": "each clip's lead-in frames and its first frame"}
     out["parameters"] = {"pcnn": params.to_dict(),
-                         "detect": {**dp.to_dict(), "floor": "per clip, from meta camera"}}
+                         "detect": {**dp.to_dict(), "floor": "per clip, from its camera "
+                                    f"mounting, {FLOOR_MM} mm" if floor else "off"}}
     out["seconds"] = round(time.perf_counter() - t0, 2)
     return out
 

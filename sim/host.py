@@ -225,11 +225,8 @@ class Host:
         hw = split_results(out, sums, p)
         t = time.time()
         if self.top == "detect":
-            from golden.select import detect_clip, gate, select_cycles
-            gated = gate(np.stack(frames), self.dp)
-            refs = [pcnn.ref_pcnn(f, p) for f in gated]
-            sels = detect_clip(np.stack(frames), p, self.dp,
-                               pcnn=([r.t for r in refs], [r.seg for r in refs]))
+            from golden.select import detect_stream, select_cycles
+            _, refs, sels = detect_stream(depth, first, last, p, self.dp)
         else:
             refs = [pcnn.ref_pcnn(f, p) for f in frames]
             sels = [None] * len(refs)

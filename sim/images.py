@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-__all__ = ["depth_rgb", "labels_rgb", "save_row"]
+__all__ = ["depth_rgb", "labels_rgb", "mask_over", "save_row"]
 
 
 def depth_rgb(depth, near=500, far=5000):
@@ -28,6 +28,14 @@ def labels_rgb(labels, background=None):
     if background is not None:
         rgb[lab == background] = 0
     return rgb
+
+
+def mask_over(depth, mask, colour=(255, 40, 40), alpha=0.6):
+    """The depth picture with ``mask`` (bool, H x W) painted over it."""
+    rgb = depth_rgb(depth).astype(np.float64)
+    m = np.asarray(mask, dtype=bool)
+    rgb[m] = (1 - alpha) * rgb[m] + alpha * np.asarray(colour, dtype=np.float64)
+    return rgb.astype(np.uint8)
 
 
 def save_row(images, path, scale=2, gap=4):

@@ -95,7 +95,8 @@ def random_frames(rng, n, h, w, invalid=0.08):
     return out
 
 
-def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=None):
+def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=None,
+                 block_mm=1500):
     """A near block moving right in front of a noisy wall, over a sloping "floor" band at the
     bottom, with invalid pixels sprinkled in: every detection case in a few frames (arrivals,
     uncovered wall, flicker of validity, floor contact). The block stops moving from frame
@@ -107,7 +108,8 @@ def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=
         d[h - floor_rows:, :] = 2000 + 40 * np.arange(floor_rows)[:, None]
         kk = k if still_from is None else min(k, still_from)
         x0 = 2 + step * kk
-        d[2:h - floor_rows + 1, x0:x0 + 5] = 1500 + rng.integers(-10, 10, (h - floor_rows - 1, 5))
+        d[2:h - floor_rows + 1, x0:x0 + 5] = block_mm + rng.integers(-10, 10,
+                                                                     (h - floor_rows - 1, 5))
         d[rng.random((h, w)) < holes] = 0
         out.append(d.astype(np.uint16))
     return out

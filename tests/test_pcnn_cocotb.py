@@ -1,11 +1,15 @@
-"""cocotb on the generated Verilog of the PCNN engine: Verilator always, Icarus when installed."""
+"""cocotb on the generated Verilog of the PCNN engine and the detection top: Verilator always,
+Icarus when installed."""
 
+import json
 import os
 
 import pytest
+from cocotb_tools.check_results import get_results
 from cocotb_tools.runner import get_runner
 
-from golden.params import DEFAULT
+from golden.floor import NO_FLOOR
+from golden.params import DEFAULT, DETECT_DEFAULT
 from hw.toolchain import (
     BUILD,
     REPO,
@@ -22,10 +26,10 @@ SIMS = ["verilator", pytest.param("icarus", marks=pytest.mark.skipif(
     not have_icarus(), reason="Icarus Verilog (iverilog) is not installed"))]
 
 
-def run_cocotb(sim, top, bench, params, testcase=None):
-    """Build ``top``'s Verilog for ``params`` with ``sim`` (cached per configuration) and run the
-    cocotb module ``bench`` from tests/ against it."""
-    verilog = verilog_of(top, params)
+def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT):
+    """Build ``top``'s Verilog for ``params`` (and ``dp``) with ``sim`` (cached per
+    configuration) and run the cocotb module ``bench`` from tests/ against it."""
+    verilog = verilog_of(top, params, dp)
     if sim == "icarus":
         verilog = for_icarus(verilog)
     build_dir = BUILD / "cocotb" / f"{sim}-{top}-{config_hash(verilog)}"
@@ -34,17 +38,23 @@ def run_cocotb(sim, top, bench, params, testcase=None):
     if not src.exists() or src.read_text() != verilog:
         src.write_text(verilog)
     env = verilator_env() if sim == "verilator" else None
-    extra = {"PCNN_WIDTH": str(params.width), "PCNN_HEIGHT": str(params.height)}
+    extra = {"PCNN_WIDTH": str(params.width), "PCNN_HEIGHT": str(params.height),
+             "DETECT_PARAMS": json.dumps(dp.to_dict())}
     with using_env(env if env is not None else dict(os.environ)):
         runner = get_runner(sim)
         runner.build(sources=[src], hdl_toplevel=top, build_dir=build_dir,
                      build_args=VERILATOR_ARGS if sim == "verilator" else [],
                      timescale=("1ns", "1ps"), log_file=build_dir / "build.log")
+        xml = build_dir / f"{bench}-{(testcase or 'all').replace('/', '_')}.xml"
+        xml.unlink(missing_ok=True)
         runner.test(test_module=bench, hdl_toplevel=top, build_dir=build_dir,
                     test_dir=REPO / "tests", extra_env=extra, testcase=testcase,
-                    timescale=("1ns", "1ps"),
-                    results_xml=str(build_dir / f"{bench}-{testcase or 'all'}.xml"),
+                    timescale=("1ns", "1ps"), results_xml=str(xml),
                     log_file=build_dir / f"{bench}.log")
+    # The runner checks results only under pytest and passes when no test ran: check here.
+    tests, failed = get_results(xml)
+    assert tests > 0, f"no cocotb test of {bench} ran (testcase filter {testcase!r})"
+    assert failed == 0, f"{failed} of {tests} cocotb tests of {bench} failed; see {build_dir}"
 
 
 @pytest.mark.parametrize("sim", SIMS)
@@ -55,4 +65,12 @@ def test_pcnn_runner(sim):
 @pytest.mark.slow
 def test_pcnn_full_size_runner():
     """One full 176x144 frame, per-cycle under cocotb + Verilator, gaps and stalls included."""
-    run_cocotb("verilator", "pcnn", "cocotb_pcnn", DEFAULT, testcase="frames_match_golden")
+    run_cocotb("verilator", "pcnn", "cocotb_pcnn", DEFAULT,
+               testcase="frames_match_golden/in_gap=0.3/out_stall=0.5")
+
+
+@pytest.mark.parametrize("sim", SIMS)
+def test_detect_runner(sim):
+    dp = DETECT_DEFAULT.replace(min_area_cm2=0, max_area_cm2=0, thr=8, flat=8, max_segments=256,
+                                floor=tuple([NO_FLOOR] * 9 + [2000] * 3))
+    run_cocotb(sim, "detect", "cocotb_detect", DEFAULT.replace(width=24, height=12), dp=dp)

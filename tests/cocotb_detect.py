@@ -1,0 +1,103 @@
+"""cocotb bench for the detection top's generated Verilog (run by ``test_pcnn_cocotb.py``).
+
+The PCNN bench's driver and monitor; the model is ``golden.select.detect_stream``; the checker
+compares every pixel (firing time, segment, person bit) and every summary field. Geometry and the
+detection constants come from the environment (PCNN_WIDTH, PCNN_HEIGHT, DETECT_PARAMS), as the
+Verilog was built.
+"""
+
+import json
+import os
+
+import cocotb
+import numpy as np
+from cocotb_pcnn import Driver, Monitor, reset
+from scenes import mover_frames, random_frames
+
+from golden.params import DEFAULT, DETECT_DEFAULT
+from golden.select import detect_stream, select_cycles
+from hw.layouts import detect_out_layout, detect_summary_layout
+from hw.vsim import unpack, words_of
+
+PARAMS = DEFAULT.replace(width=int(os.environ.get("PCNN_WIDTH", DEFAULT.width)),
+                         height=int(os.environ.get("PCNN_HEIGHT", DEFAULT.height)))
+DP = DETECT_DEFAULT.replace(**json.loads(os.environ.get("DETECT_PARAMS", "{}")))
+
+
+def check(pixels, summaries, want):
+    p, dp = PARAMS, DP
+    frames, refs, sels = want
+    out = unpack(detect_out_layout(p), np.array(pixels, dtype=np.uint64))
+    lay = detect_summary_layout(dp)
+    sums = unpack(lay, words_of(lay, summaries))
+    assert len(out["t"]) == len(frames) * p.pixels, "result pixel count"
+    shape = (p.height, p.width)
+    for k, (f, r, s) in enumerate(zip(frames, refs, sels)):
+        sl = slice(k * p.pixels, (k + 1) * p.pixels)
+        assert out["first"][sl][0] == 1 and out["first"][sl].sum() == 1, f"frame {k} first"
+        assert out["last"][sl][-1] == 1 and out["last"][sl].sum() == 1, f"frame {k} last"
+        assert np.array_equal(out["t"][sl].reshape(shape), r.t), f"frame {k}: t"
+        assert np.array_equal(out["seg"][sl].reshape(shape), s.seg), f"frame {k}: seg"
+        assert np.array_equal(out["person"][sl].reshape(shape).astype(bool), s.mask), \
+            f"frame {k}: person"
+        got = {n: int(sums[n][k]) for n in sums}
+        assert got["sweeps"] == r.sweeps and got["cycles"] - got["stalls"] == r.cycles, k
+        assert (got["short"], got["long"], got["dropped"]) == (f.short, f.long, f.dropped), k
+        assert (got["n_near"], got["n_far"], got["fg_current"]) == (
+            s.n_near, s.n_far, int(s.foreground_current)), f"frame {k}: counts"
+        assert got["person_pixels"] == s.person_pixels, f"frame {k}: person pixels"
+        assert (got["segments"], got["overflow"]) == (s.segments, int(s.overflow)), k
+        assert got["d_cycles"] - got["d_stalls"] == select_cycles(p), f"frame {k}: cycles"
+
+
+async def _run(dut, d, f, l, gap, stall, seed):
+    want = detect_stream(d, f, l, PARAMS, DP)
+    mon = Monitor(dut, stall, seed + 1)
+    task = cocotb.start_soon(mon.run(len(want[0])))
+    await Driver(dut, gap, seed).send(d, f, l)
+    await task
+    check(mon.pixels, mon.summaries, want)
+    return want
+
+
+@cocotb.test(timeout_time=400, timeout_unit="ms")
+@cocotb.parametrize(in_gap=[0.0, 0.3], out_stall=[0.0, 0.5])
+async def frames_match_golden(dut, in_gap, out_stall):
+    """A mover that stops, then random frames, back to back, under gaps and backpressure."""
+    await reset(dut)
+    p = PARAMS
+    seed = int(in_gap * 10) * 7 + int(out_stall * 10)
+    frames = mover_frames(p.height, p.width, 6, seed, still_from=3)
+    frames += random_frames(np.random.default_rng(seed), 2, p.height, p.width)
+    d = np.concatenate([x.ravel() for x in frames])
+    first = np.zeros(d.size, dtype=bool)
+    last = np.zeros(d.size, dtype=bool)
+    first[::p.pixels] = True
+    last[p.pixels - 1::p.pixels] = True
+    want = await _run(dut, d, first, last, in_gap, out_stall, seed)
+    assert any(s.person_pixels for s in want[2]), "the scene must have a person to find"
+
+
+@cocotb.test(timeout_time=400, timeout_unit="ms")
+async def bad_framing_is_followed(dut):
+    """Junk before `first`, `last` too early, `last` missing, a `first` inside a frame."""
+    await reset(dut)
+    p = PARAMS
+    good = mover_frames(p.height, p.width, 4, 9)
+    n = p.pixels
+    beats = []
+
+    def put(frame, count, last_at):
+        flat = frame.ravel()
+        for k in range(count):
+            beats.append((flat[k], k == 0, k == last_at))
+
+    beats += [(700, False, False)] * 2
+    put(good[0], n, n - 1)
+    put(good[1], 5, 4)
+    put(good[2], n, None)
+    beats += [(900, False, False)] * 3
+    put(good[3], 3, None)
+    put(good[0], n, n - 1)
+    d, f, l = (np.array(x) for x in zip(*beats))
+    await _run(dut, d, f, l, 0.2, 0.3, 3)

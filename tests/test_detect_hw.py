@@ -1,0 +1,128 @@
+"""The detection top (TempDiff -> PcnnEngine -> Select) against golden, bit for bit."""
+
+import numpy as np
+import pytest
+from scenes import mover_frames, random_frames
+
+from golden.floor import NO_FLOOR
+from golden.params import DEFAULT, DETECT_DEFAULT
+from golden.select import detect_stream, select_cycles
+from hw.detect import Detector, Select, TempDiff, flush_cycles
+from hw.vsim import VerilatorSim
+from sim.host import Host, beats_of, split_results
+from sim.pysim import AmaranthSim
+
+P24 = DEFAULT.replace(width=24, height=12)
+DP = DETECT_DEFAULT.replace(min_area_cm2=0, max_area_cm2=0, thr=8, flat=8, max_segments=256,
+                            floor=tuple([NO_FLOOR] * 9 + [2000] * 3))
+
+
+def check(hw, want, params, dp):
+    """Every pixel and summary field of the detection top against ``detect_stream``."""
+    frames, refs, sels = want
+    assert len(hw) == len(frames)
+    for k, (h, f, r, s) in enumerate(zip(hw, frames, refs, sels)):
+        assert np.array_equal(h["t"], r.t), f"frame {k}: t"
+        assert np.array_equal(h["seg"], s.seg), f"frame {k}: seg"
+        assert np.array_equal(h["person"].astype(bool), s.mask), f"frame {k}: person"
+        assert h["sweeps"] == r.sweeps and h["converged"] == int(r.converged), f"frame {k}"
+        assert h["cycles"] - h["stalls"] == r.cycles, f"frame {k}: pcnn cycles"
+        assert (h["short"], h["long"], h["dropped"]) == (f.short, f.long, f.dropped), k
+        assert (h["n_near"], h["n_far"], h["fg_current"]) == (
+            s.n_near, s.n_far, int(s.foreground_current)), f"frame {k}: counts"
+        assert h["person_pixels"] == s.person_pixels, f"frame {k}: person count"
+        assert (h["segments"], h["overflow"]) == (s.segments, int(s.overflow)), k
+        assert h["d_cycles"] - h["d_stalls"] == select_cycles(params), f"frame {k}: cycles"
+
+
+def run_amaranth(params, dp, depth, first, last, n, **stalls):
+    out, sums, _ = AmaranthSim("detect", params, dp=dp).run(depth, first, last, n, **stalls)
+    return split_results(out, sums, params)
+
+
+@pytest.mark.parametrize("stalls", [dict(), dict(in_gap=0.3, out_stall=0.4, sum_stall=0.5,
+                                                  seed=4)])
+def test_detector_matches_golden_amaranth(stalls):
+    frames = mover_frames(12, 24, 5, 2) + random_frames(np.random.default_rng(1), 1, 12, 24)
+    d, f, l = beats_of(frames)
+    hw = run_amaranth(P24, DP, d, f, l, len(frames), **stalls)
+    check(hw, detect_stream(d, f, l, P24, DP), P24, DP)
+    assert hw[2]["person"].sum() > 0
+
+
+def test_bad_framing_is_followed():
+    """Junk before `first`, `last` too early, `last` missing, `first` inside a frame: the
+    temporal difference cuts the same frames as the engine and golden."""
+    p = P24
+    good = mover_frames(12, 24, 5, 7)
+    n = p.pixels
+    beats = []
+
+    def put(frame, count, last_at):
+        flat = frame.ravel()
+        for k in range(count):
+            beats.append((flat[k], k == 0, k == last_at))
+
+    beats += [(700, False, False)] * 2
+    put(good[0], n, n - 1)
+    put(good[1], 5, 4)
+    put(good[2], n, None)
+    beats += [(900, False, False)] * 3
+    put(good[3], 30, None)
+    put(good[4], n, n - 1)
+    put(good[0], 1, 0)
+    put(good[1], n, n - 1)
+    d, f, l = (np.array(x) for x in zip(*beats))
+    want = detect_stream(d, f, l, p, DP)
+    assert [w.short for w in want[0]] == [False, True, False, True, False, True, False]
+    hw = run_amaranth(p, DP, d, f, l, len(want[0]), in_gap=0.2, out_stall=0.3, seed=2)
+    check(hw, want, p, DP)
+
+
+def test_segment_overflow_is_flagged():
+    """More segments than numbers: the rest are reported as no segment and never the person."""
+    p = DEFAULT.replace(width=32, height=20)
+    dp = DP.replace(floor=())
+    rng = np.random.default_rng(5)
+    # isolated pixels at distinct depths: hundreds of one-pixel segments
+    frames = []
+    for _ in range(2):
+        d = np.zeros((20, 32), np.uint16)
+        d[::2, ::2] = rng.integers(800, 4000, (10, 16))
+        d[1::2, 1::2] = rng.integers(800, 4000, (10, 16))
+        frames.append(d)
+    b = beats_of(frames)
+    want = detect_stream(*b, p, dp)
+    assert want[2][0].overflow
+    check(run_amaranth(p, dp, *b, len(frames)), want, p, dp)
+
+
+def test_components_check_their_parameters():
+    with pytest.raises(TypeError):
+        TempDiff(P24, "nope")
+    with pytest.raises(ValueError):
+        Select(P24, DP.replace(rule="paper"))
+    with pytest.raises(ValueError):
+        Detector(P24, DP.replace(floor=(1, 2, 3)))
+    assert flush_cycles(P24) == 28
+
+
+def test_detector_verilator_many_frames_with_stalls():
+    """Verilator, 40 frames of a mover that stops, random stalls: bit-exact throughout."""
+    frames = mover_frames(12, 24, 40, 11, still_from=6)
+    d, f, l = beats_of(frames)
+    sim = VerilatorSim("detect", P24, dp=DP, log=None)
+    out, sums, _ = sim.run(d, f, l, len(frames), in_gap=0.25, out_stall=0.35, sum_stall=0.3,
+                           seed=8)
+    check(split_results(out, sums, P24), detect_stream(d, f, l, P24, DP), P24, DP)
+
+
+def test_host_reports_a_mismatch_when_golden_disagrees():
+    """The comparison can fail: golden with another threshold than the built hardware."""
+    frames = mover_frames(12, 24, 4, 3)
+    host = Host("verilator", P24, top="detect", dp=DP, log=None)
+    rep = host.run(frames)
+    assert rep.mismatches == 0 and rep.mismatches_by_stage == {"pcnn": 0, "detect": 0}
+    host.dp = DP.replace(min_overlap=200)   # no segment of these frames has 200 arrivals
+    rep = host.run(frames)
+    assert rep.mismatches_by_stage["detect"] > 0 and rep.mismatches_by_stage["pcnn"] == 0
