@@ -152,7 +152,8 @@ class DetectParams:
 
     * seed:  ``hit >= min_overlap`` and (``seed_net``) ``hit > gone`` and
       ``lo[T] <= size <= hi[T]``: the mover arrived here, and it is person-sized;
-    * carry: ``kept << carry_shift >= size`` and ``gone <= carry_gone`` and ``size <= hi[T]``:
+    * carry: ``kept << carry_shift >= size`` and ``gone <= carry_gone`` (with ``carry_frac = f >
+      0`` instead ``gone << f <= size``) and ``size <= hi[T]``:
       mostly inside last frame's mask (a person who stopped moving stays found) but not
       background the person has just uncovered (that appears by getting farther).
 
@@ -174,6 +175,7 @@ class DetectParams:
     carry: bool = True
     carry_shift: int = 1
     carry_gone: int = 4
+    carry_frac: int = 6
     min_area_cm2: int = 300
     max_area_cm2: int = 12000
     fxfy: int = 50860
@@ -215,6 +217,8 @@ class DetectParams:
             raise ValueError(f"min_overlap must be in 1..{self.cmax}, not {self.min_overlap}")
         if not 0 <= self.carry_gone <= self.cmax:
             raise ValueError(f"carry_gone must be in 0..{self.cmax}, not {self.carry_gone}")
+        if not 0 <= self.carry_frac <= 12:
+            raise ValueError(f"carry_frac must be in 0..12, not {self.carry_frac}")
         if not 0 <= self.carry_shift <= 8:
             raise ValueError(f"carry_shift must be in 0..8, not {self.carry_shift}")
         for name in ("min_area_cm2", "max_area_cm2"):

@@ -110,7 +110,8 @@ def select(seg, t, td: TempDiff, prev_mask=None, params=DEFAULT, dp=DETECT_DEFAU
     carried = np.zeros(n, dtype=bool)
     if dp.carry and prev_mask is not None:
         kept = count(prev_mask)
-        carried = ((kept << dp.carry_shift) >= size) & (gone <= dp.carry_gone) & (size <= hi)
+        few_gone = ((gone << dp.carry_frac) <= size) if dp.carry_frac else (gone <= dp.carry_gone)
+        carried = ((kept << dp.carry_shift) >= size) & few_gone & (size <= hi)
         carried &= ~seed
     chosen = seed | carried
     mask = np.zeros(cid.size, dtype=bool)

@@ -52,8 +52,9 @@ def check_detect(component, params, dp):
 
 
 def flush_cycles(params):
-    """Advances :class:`TempDiff` runs after a frame's last pixel to finish its E map."""
-    return params.width + 4
+    """Advances :class:`TempDiff` runs after a frame's last pixel to finish its E map: the
+    window's lag (a row and a pixel), the store's read latency and three pipeline stages."""
+    return params.width + 1 + BankedStore.LATENCY + 3
 
 
 def _quantise(depth, dp):
@@ -112,9 +113,9 @@ class TempDiff(wiring.Component):
         qb = dp.qbits
         jmax = P + FL + 2
 
-        m.submodules.store = store = Memory(shape=qb, depth=P, init=[])
-        rd = store.read_port()
-        wr = store.write_port()
+        # Q(D(t-1)): read three advances ahead of its use, written when used (registered
+        # bank outputs keep the block RAMs' clock-to-output off the window's compare chain)
+        m.submodules.store = store = BankedStore(qb, P)
 
         # ---- framing (golden.pcnn.split_stream), the gate, and the advance source
         WAIT, IN, PAD, FLUSH, END, PEND = range(6)
@@ -198,19 +199,20 @@ class TempDiff(wiring.Component):
             m.d.sync += [pos.eq(a_j + 1), px.eq(Mux(a_x == W - 1, 0, a_x + 1)),
                          py.eq(Mux(a_x == W - 1, a_y + 1, a_y))]
 
-        # ---- stage B: Q(D(t)) and the stored Q(D(t-1)) of the same pixel
+        # ---- stage B (three advances on): Q(D(t)) and the stored Q(D(t-1)) of the same pixel
         a_q = _quantise(a_depth, dp)
         a_real = a_j < P
-        b_q = Signal(qb)
-        b_j = Signal(range(jmax))
-        b_x = Signal(range(W))
-        b_y = Signal(range(H + 4))
-        b_real = Signal()
-        m.d.comb += [rd.addr.eq(Mux(a_real, a_j, 0)), rd.en.eq(adv)]
-        with m.If(adv):
-            m.d.sync += [b_q.eq(a_q), b_j.eq(a_j), b_x.eq(a_x), b_y.eq(a_y), b_real.eq(a_real)]
-        b_qp = rd.data
-        m.d.comb += [wr.addr.eq(b_j), wr.data.eq(b_q), wr.en.eq(adv & b_real)]
+        m.d.comb += [store.r_addr.eq(Mux(a_real, a_j, 0)), store.en.eq(adv)]
+        vals = dict(q=a_q, j=a_j, x=a_x, y=a_y, real=a_real)
+        widths = dict(q=qb, j=range(jmax), x=range(W), y=range(H + 4), real=1)
+        for k in range(BankedStore.LATENCY):
+            nxt = {n: Signal(widths[n], name=f"b{k}_{n}") for n in vals}
+            with m.If(adv):
+                m.d.sync += [nxt[n].eq(vals[n]) for n in vals]
+            vals = nxt
+        b_q, b_j, b_x, b_y, b_real = (vals[n] for n in ("q", "j", "x", "y", "real"))
+        b_qp = store.r_data
+        m.d.comb += [store.w_addr.eq(b_j), store.w_data.eq(b_q), store.w_en.eq(adv & b_real)]
 
         # ---- stage C: a column of each window (rows y-2, y-1, y at column x)
         def lines(value, name):
@@ -300,11 +302,11 @@ class Select(wiring.Component):
 
     *Collect* (one pixel per cycle, never stalls the engine): each segment gets a number in
     raster order of its first pixel (the canonical id is that pixel's index, so the first pixel
-    of a segment is the one with ``seg == index``), kept in a frame-sized map from canonical id
-    to number; a table indexed by number accumulates ``size``, ``kept`` (pixels in the previous
+    of a segment is the one with ``seg == index``). A frame-sized buffer keeps each pixel's
+    (number, firing time); the first pixel's cell doubles as the map from canonical id to number
+    (later pixels of the segment read it there). A table indexed by number accumulates ``size``, ``kept`` (pixels in the previous
     frame's person mask), ``hit`` and ``gone`` (from the E map of the frame's parity), with a
-    transparent read port so back-to-back updates of one segment need no forwarding. A
-    frame-sized buffer keeps each pixel's (number, firing time).
+    transparent read port so back-to-back updates of one segment need no forwarding.
 
     *Emit* (one pixel per cycle under full backpressure): the buffer is read back, each pixel's
     segment decided from its table entry and its firing time's area bounds (golden
@@ -351,7 +353,6 @@ class Select(wiring.Component):
         m.submodules.mask = mask = Memory(shape=1, depth=P, init=[])
         pm_wr = mask.write_port()
         pm_rd = mask.read_port()
-        m.submodules.map = idmap = BankedStore(ib, P)
         m.submodules.cells = cells = BankedStore(cell, P)
         m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
         t_wr = table.write_port()
@@ -398,20 +399,18 @@ class Select(wiring.Component):
         s2, s3 = stage[1], stage[2]
         collecting = state == COLLECT
 
-        # map reads at S0, E map and mask reads at S2, all with data at S3
-        m.d.comb += [
-            idmap.en.eq(1), idmap.r_addr.eq(Mux(inp.seg < P, inp.seg, 0)),
-            e_rd.addr.eq(Mux(parity, P, 0) + s2["i"]), e_rd.en.eq(1),
-        ]
+        # The number of a segment is in the cell of its first pixel (the pixel whose index is the
+        # canonical id): read it at S0; the E map and mask at S2; all with data at S3.
+        m.d.comb += [e_rd.addr.eq(Mux(parity, P, 0) + s2["i"]), e_rd.en.eq(1)]
         root3 = s3["seg"] == s3["i"]
         none3 = s3["seg"] == p.no_segment
-        # Roots numbered in the last four cycles: their map writes are not visible to the reads
+        # Roots numbered in the last four cycles: their cell writes are not visible to the reads
         # of the pixels just behind them.
         hist = [(Signal(name=f"h{k}_v"), Signal(p.seg_bits, name=f"h{k}_idx"),
                  Signal(ib, name=f"h{k}_cid")) for k in range(4)]
         new_id = Mux(next_id < NONE, next_id, NONE)
         looked = Signal(ib)
-        m.d.comb += looked.eq(idmap.r_data)
+        m.d.comb += looked.eq(cell(cells.r_data).cid)
         for hv, hidx, hcid in reversed(hist):   # the newest match wins
             with m.If(hv & (hidx == s3["seg"])):
                 m.d.comb += looked.eq(hcid)
@@ -422,7 +421,6 @@ class Select(wiring.Component):
         m.d.sync += [hist[k][n].eq(hist[k - 1][n]) for k in range(1, 4) for n in range(3)]
         upd3 = s3["v"] & ~none3 & (cid3 != NONE)
         m.d.comb += [
-            idmap.w_addr.eq(s3["i"]), idmap.w_data.eq(new_id), idmap.w_en.eq(s3["v"] & root3),
             cells.w_addr.eq(s3["i"]),
             cells.w_data.eq(Cat(Mux(none3, NONE, cid3), s3["t"])),
             cells.w_en.eq(s3["v"]),
@@ -492,8 +490,11 @@ class Select(wiring.Component):
             seed = seed & (got.hit > got.gone)
         person = seed
         if dp.carry:
-            carry = (((got.kept << dp.carry_shift) >= got.size) & (got.gone <= dp.carry_gone)
-                     & (got.size <= hi))
+            if dp.carry_frac:
+                few_gone = (got.gone << dp.carry_frac) <= got.size
+            else:
+                few_gone = got.gone <= dp.carry_gone
+            carry = ((got.kept << dp.carry_shift) >= got.size) & few_gone & (got.size <= hi)
             person = person | carry
         person4 = Signal()
         m.d.comb += person4.eq(~e4_none & person)
@@ -509,7 +510,8 @@ class Select(wiring.Component):
             pm_wr.addr.eq(e4_i), pm_wr.data.eq(person4), pm_wr.en.eq(eadv & e4_v),
             pm_rd.addr.eq(s2["i"]), pm_rd.en.eq(1),
             self.o.valid.eq(out_valid), self.o.payload.eq(out),
-            cells.en.eq(eadv), cells.r_addr.eq(Mux(ei < P, ei, 0)),
+            cells.en.eq(Mux(emitting, eadv, 1)),
+            cells.r_addr.eq(Mux(emitting, Mux(ei < P, ei, 0), Mux(inp.seg < P, inp.seg, 0))),
             r_rd.addr.eq(c3.cid), r_rd.en.eq(eadv),
         ]
         # The table's one read port: S3's number while collecting, E3's while emitting.

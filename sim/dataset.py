@@ -288,4 +288,4 @@ def build_specs(preset: str, seed: int, mocap: str | None, clips: int | None,
 
 
 __all__ = ["Clip", "ClipError", "load_clip", "save_clip", "write_clip", "build_specs",
-           "default_mocap_dir"]
+           "PAPER_LEAD_IN", "default_mocap_dir"]

@@ -165,3 +165,16 @@ def test_shared_clip_parses_and_drives_the_body(path):
     whole = clip.joints15() * (shape.height_m / clip.standing_height())
     assert (whole[:, J["head"], 2] > whole[:, J["l_foot"], 2]).mean() > 0.9
     assert set(JOINT_NAMES) == set(clip.mapping())
+
+
+@pytest.mark.skipif(not SHARED, reason="shared mocap folder not present")
+def test_lead_in_holds_the_first_pose_of_a_short_clip():
+    """A 2 s lead-in before a clip that is shorter than that: the frames before the BVH clip's
+    start repeat its first pose; the scored frames are the clip's own."""
+    path = min(SHARED, key=lambda p: p.stat().st_size)
+    shape = BodyShape(height_m=1.75)
+    plain = bvh_motion(path, shape, 10, 30.0, np.random.default_rng(0), start=0.0)
+    led = bvh_motion(path, shape, 70, 30.0, np.random.default_rng(0), start=0.0, lead_in=60)
+    assert led.joints.shape[0] == 70
+    assert np.allclose(led.joints[0], led.joints[59])
+    assert np.allclose(led.joints[60:], plain.joints, atol=1e-9)

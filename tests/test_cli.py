@@ -25,9 +25,50 @@ def test_sim_writes_the_json_fields(tmp_path, capsys):
                 "simulator", "sim_seconds", "sim_frames_per_s"):
         assert key in j
     assert j["frames"] == 2 and j["mismatches"] == 0 and j["simulator"] == "verilator"
-    assert set(j["cycles_per_frame"]) == {"pcnn", "total"}
-    assert len(list(img.glob("*.png"))) == 2
+    assert set(j["cycles_per_frame"]) == {"pcnn", "detect", "total"}
+    assert j["stages"] == ["pcnn", "detect"] and j["mismatches_by_stage"]["detect"] == 0
+    assert len(list(img.glob("*_detect.png"))) == 2
     assert "RESULT: bit-exact" in capsys.readouterr().out
+
+
+def test_sim_pcnn_stage_alone(tmp_path):
+    out = tmp_path / "s.json"
+    assert main(["sim", "--frames", "1", *SMALL, "--stages", "pcnn", "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert j["stages"] == ["pcnn"] and set(j["cycles_per_frame"]) == {"pcnn", "total"}
+
+
+def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
+    from sim.render_cmd import render
+    import argparse
+    data = tmp_path / "clips"
+    render(argparse.Namespace(out=str(data), preset="demo", clips=1, frames=6, mocap=None,
+                              seed=0, lead_in=None))
+    out = tmp_path / "e.json"
+    assert main(["eval", "--task", "detection", "--data", str(data), "--split", "all",
+                 "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert set(j["pixel"]) == {"precision", "recall", "f1"}
+    assert set(j["frame"]) == {"precision", "recall"}
+    assert j["frames"] == 5 and j["warmup_frames"] == 1
+    assert "moved_furniture" in j["conditions"]
+    assert 0.5 < j["pixel"]["recall"] <= 1 and 0.5 < j["pixel"]["precision"] <= 1
+    # a switch changes the result: with no segment able to seed, nothing is found
+    assert main(["eval", "--task", "detection", "--data", str(data), "--split", "all",
+                 "--set", "min_overlap=255", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["pixel"]["recall"] == 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--task", "detection", "--data", "/nonexistent"], "neither a clip file"),
+    (["eval", "--task", "detection", "--data", ".", "--set", "nope=1"], "--set"),
+    (["eval", "--task", "detection", "--data", ".", "--set", "carry=maybe"], "true or false"),
+    (["eval", "--task", "detection", "--data", ".", "--set", "thr=x"], "integer"),
+])
+def test_eval_bad_usage(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
 
 
 @pytest.mark.parametrize("kind", ["fst", "vcd"])

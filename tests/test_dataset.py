@@ -9,6 +9,7 @@ from PIL import Image
 
 from sim.camera import SR4000
 from sim.dataset import (
+    PAPER_LEAD_IN,
     ClipError,
     build_specs,
     default_mocap_dir,
@@ -130,10 +131,14 @@ def test_paper_preset_split(tmp_path):
     for i in range(12):
         (tmp_path / f"{i:03d}_01.bvh").write_text("")
     specs = paper_specs(0, tmp_path, None, None)
-    assert len(specs) == 150 and all(s.frames == 10 for s in specs)
+    lead = PAPER_LEAD_IN
+    assert len(specs) == 150 and all(s.frames == 10 + lead for s in specs)
+    assert all(s.extra["lead_in"] == lead for s in specs)
     train = [s for s in specs if s.split == "train"]
     test = [s for s in specs if s.split == "test"]
-    assert sum(s.frames for s in train) == 1200 and sum(s.frames for s in test) == 300
+    assert sum(s.frames - lead for s in train) == 1200
+    assert sum(s.frames - lead for s in test) == 300
+    assert all(s.frames == 10 for s in paper_specs(0, tmp_path, None, None, lead_in=0))
     assert not {s.subject.subject for s in train} & {s.subject.subject for s in test}
     train_bvh = {s.bvh for s in train if s.bvh}
     test_bvh = {s.bvh for s in test if s.bvh}
