@@ -308,7 +308,8 @@ class Select(wiring.Component):
     frame's person mask), ``hit`` and ``gone`` (from the E map of the frame's parity), with a
     transparent read port so back-to-back updates of one segment need no forwarding.
 
-    *Emit* (one pixel per cycle under full backpressure): the buffer is read back, each pixel's
+    *Emit* (one pixel per cycle under full backpressure, a 6-stage pipeline): the buffer is read
+    back, each pixel's
     segment decided from its table entry and its firing time's area bounds (golden
     ``select``), the person bit written to the mask for the next frame, and ``(t, seg, person)``
     sent; then the summary.
@@ -459,7 +460,8 @@ class Select(wiring.Component):
                          new.hit.eq(sat(old.hit, near4)), new.gone.eq(sat(old.gone, gone4))]
         m.d.comb += [t_wr.addr.eq(cid4), t_wr.data.eq(new), t_wr.en.eq(upd4)]
 
-        # ---- emit: E0 (cell read) .. E3 (cell) .. E4 (entry, root) .. E5 (output register)
+        # ---- emit: E0 (cell read) .. E3 (cell) .. E4 (entry, root read) .. E5 (registered,
+        # decided) .. output register
         out_valid = Signal()
         out = Signal(detect_out_layout(p))
         eadv = Signal()
@@ -482,9 +484,19 @@ class Select(wiring.Component):
         with m.If(eadv):
             m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.t),
                          e4_none.eq(c3.cid == NONE)]
-        got = entry(t_rd.data)
-        lo = Array([Const(v, cb + 1) for v in lo_tab])[e4_t]
-        hi = Array([Const(v, 17) for v in hi_tab])[e4_t]
+        # E5: the entry and the canonical id registered (the block RAMs' clock-to-output stays
+        # off the decision's compare chains)
+        e5_v = Signal()
+        e5_i = Signal(range(P))
+        e5_t = Signal(p.t_bits)
+        e5_none = Signal()
+        e5_root = Signal(p.seg_bits)
+        got = Signal(entry)
+        with m.If(eadv):
+            m.d.sync += [e5_v.eq(e4_v), e5_i.eq(e4_i), e5_t.eq(e4_t), e5_none.eq(e4_none),
+                         e5_root.eq(r_rd.data), got.eq(t_rd.data)]
+        lo = Array([Const(v, cb + 1) for v in lo_tab])[e5_t]
+        hi = Array([Const(v, 17) for v in hi_tab])[e5_t]
         seed = (got.hit >= dp.min_overlap) & (got.size >= lo) & (got.size <= hi)
         if dp.seed_net:
             seed = seed & (got.hit > got.gone)
@@ -496,18 +508,18 @@ class Select(wiring.Component):
                 few_gone = got.gone <= dp.carry_gone
             carry = ((got.kept << dp.carry_shift) >= got.size) & few_gone & (got.size <= hi)
             person = person | carry
-        person4 = Signal()
-        m.d.comb += person4.eq(~e4_none & person)
+        person5 = Signal()
+        m.d.comb += person5.eq(~e5_none & person)
         with m.If(eadv):
             m.d.sync += [
-                out_valid.eq(e4_v),
-                out.t.eq(e4_t), out.seg.eq(Mux(e4_none, p.no_segment, r_rd.data)),
-                out.person.eq(person4), out.first.eq(e4_i == 0), out.last.eq(e4_i == P - 1),
+                out_valid.eq(e5_v),
+                out.t.eq(e5_t), out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
+                out.person.eq(person5), out.first.eq(e5_i == 0), out.last.eq(e5_i == P - 1),
             ]
-        with m.If(eadv & e4_v & person4):
+        with m.If(eadv & e5_v & person5):
             m.d.sync += person_n.eq(person_n + 1)
         m.d.comb += [
-            pm_wr.addr.eq(e4_i), pm_wr.data.eq(person4), pm_wr.en.eq(eadv & e4_v),
+            pm_wr.addr.eq(e5_i), pm_wr.data.eq(person5), pm_wr.en.eq(eadv & e5_v),
             pm_rd.addr.eq(s2["i"]), pm_rd.en.eq(1),
             self.o.valid.eq(out_valid), self.o.payload.eq(out),
             cells.en.eq(Mux(emitting, eadv, 1)),
