@@ -304,9 +304,10 @@ class Select(wiring.Component):
     raster order of its first pixel (the canonical id is that pixel's index, so the first pixel
     of a segment is the one with ``seg == index``). A frame-sized buffer keeps each pixel's
     (number, firing time); the first pixel's cell doubles as the map from canonical id to number
-    (later pixels of the segment read it there). A table indexed by number accumulates ``size``, ``kept`` (pixels in the previous
-    frame's person mask), ``hit`` and ``gone`` (from the E map of the frame's parity), with a
-    transparent read port so back-to-back updates of one segment need no forwarding.
+    (later pixels of the segment read it there). A table indexed by number accumulates
+    ``size``, ``kept`` (pixels in the previous frame's person mask), ``hit`` and ``gone`` (from
+    the E map of the frame's parity), with a transparent read port so back-to-back updates of
+    one segment need no forwarding.
 
     *Emit* (one pixel per cycle under full backpressure, a 6-stage pipeline): the buffer is read
     back, each pixel's

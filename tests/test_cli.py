@@ -39,8 +39,9 @@ def test_sim_pcnn_stage_alone(tmp_path):
 
 
 def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
-    from sim.render_cmd import render
     import argparse
+
+    from sim.render_cmd import render
     data = tmp_path / "clips"
     render(argparse.Namespace(out=str(data), preset="demo", clips=1, frames=6, mocap=None,
                               seed=0, lead_in=None))

@@ -1,6 +1,5 @@
 """Golden model of the detection stage: floor gate, temporal difference, selection."""
 
-import math
 
 import numpy as np
 import pytest
