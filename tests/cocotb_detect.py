@@ -101,3 +101,23 @@ async def bad_framing_is_followed(dut):
     put(good[0], n, n - 1)
     d, f, l = (np.array(x) for x in zip(*beats))
     await _run(dut, d, f, l, 0.2, 0.3, 3)
+
+
+FRAMES = os.environ.get("DETECT_FRAMES")
+
+
+@cocotb.test(skip=FRAMES is None, timeout_time=100, timeout_unit="ms")
+async def clips_match_golden(dut):
+    """Rendered frames (DETECT_FRAMES: an .npz with ``depth (T, H, W)``), back to back, with
+    gaps and backpressure."""
+    assert FRAMES, "DETECT_FRAMES is not set"
+    await reset(dut)
+    depth = np.load(FRAMES)["depth"]
+    p = PARAMS
+    d = depth.reshape(-1)
+    first = np.zeros(d.size, dtype=bool)
+    last = np.zeros(d.size, dtype=bool)
+    first[::p.pixels] = True
+    last[p.pixels - 1::p.pixels] = True
+    want = await _run(dut, d, first, last, 0.1, 0.2, 5)
+    assert sum(s.person_pixels > 0 for s in want[2]) >= len(want[2]) // 2

@@ -26,7 +26,7 @@ SIMS = ["verilator", pytest.param("icarus", marks=pytest.mark.skipif(
     not have_icarus(), reason="Icarus Verilog (iverilog) is not installed"))]
 
 
-def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT):
+def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT, bench_env=None):
     """Build ``top``'s Verilog for ``params`` (and ``dp``) with ``sim`` (cached per
     configuration) and run the cocotb module ``bench`` from tests/ against it."""
     verilog = verilog_of(top, params, dp)
@@ -39,7 +39,7 @@ def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT):
         src.write_text(verilog)
     env = verilator_env() if sim == "verilator" else None
     extra = {"PCNN_WIDTH": str(params.width), "PCNN_HEIGHT": str(params.height),
-             "DETECT_PARAMS": json.dumps(dp.to_dict())}
+             "DETECT_PARAMS": json.dumps(dp.to_dict()), **(bench_env or {})}
     with using_env(env if env is not None else dict(os.environ)):
         runner = get_runner(sim)
         runner.build(sources=[src], hdl_toplevel=top, build_dir=build_dir,
@@ -74,3 +74,24 @@ def test_detect_runner(sim):
     dp = DETECT_DEFAULT.replace(min_area_cm2=0, max_area_cm2=0, thr=8, flat=8, max_segments=256,
                                 floor=tuple([NO_FLOOR] * 9 + [2000] * 3))
     run_cocotb(sim, "detect", "cocotb_detect", DEFAULT.replace(width=24, height=12), dp=dp)
+
+
+@pytest.mark.slow
+def test_detect_full_size_clips_runner(tmp_path):
+    """Full-size rendered frames, per cycle under cocotb + Verilator: three frames from each demo
+    clip (moved furniture, a second mover, a fall), one camera mounting's floor table."""
+    import numpy as np
+
+    from sim.cli import demo_clip
+    from sim.dataset import load_clip
+    from sim.evaluate import clip_detect_params
+    first = demo_clip()
+    clips = [load_clip(first)] + [load_clip(first.parent / f"clip_00{k}.npz") for k in (1, 2)]
+    conds = [c.meta["conditions"] for c in clips]
+    assert conds[0]["moved_furniture"] and conds[1]["second_mover"]
+    frames = np.concatenate([c.depth[5:8] for c in clips])
+    path = tmp_path / "frames.npz"
+    np.savez(path, depth=frames)
+    dp = clip_detect_params(clips[0], DETECT_DEFAULT)
+    run_cocotb("verilator", "detect", "cocotb_detect", DEFAULT, dp=dp,
+               testcase="clips_match_golden", bench_env={"DETECT_FRAMES": str(path)})
