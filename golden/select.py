@@ -171,9 +171,9 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
 
 def select_cycles(params=DEFAULT):
     """Busy cycles of the hardware's selection stage per frame (``d_cycles - d_stalls``): one
-    pixel per cycle collected, 4 pipeline cycles and a 1-cycle hand-over of the PCNN summary,
+    pixel per cycle collected, 5 pipeline cycles and a 1-cycle hand-over of the PCNN summary,
     one pixel per cycle emitted after a 6-cycle read pipeline."""
-    return 2 * params.pixels + 11
+    return 2 * params.pixels + 12
 
 
 def detect_stream(depth, first, last, params=DEFAULT, dp=DETECT_DEFAULT):

@@ -387,9 +387,13 @@ class Select(wiring.Component):
         i0 = Signal(range(P))
         with m.If(v0):
             m.d.sync += i0.eq(Mux(inp.last, 0, i0 + 1))
+        # S0 is a register: the input beat straight from the engine's output lane multiplexer,
+        # with the cell address it needs already clipped (the address fans out to every bank).
         stage = []
         prev = dict(v=v0, i=i0, seg=inp.seg, t=inp.t, last=inp.last)
-        for k in range(1, 4):
+        s0_addr = Signal(range(P))
+        m.d.sync += s0_addr.eq(Mux(inp.seg < P, inp.seg, 0))
+        for k in range(0, 4):
             cur = {
                 "v": Signal(name=f"s{k}_v"), "i": Signal(range(P), name=f"s{k}_i"),
                 "seg": Signal(p.seg_bits, name=f"s{k}_seg"), "t": Signal(p.t_bits, name=f"s{k}_t"),
@@ -398,11 +402,12 @@ class Select(wiring.Component):
             m.d.sync += [cur[n].eq(prev[n]) for n in cur]
             stage.append(cur)
             prev = cur
-        s2, s3 = stage[1], stage[2]
+        s2, s3 = stage[2], stage[3]
         collecting = state == COLLECT
 
         # The number of a segment is in the cell of its first pixel (the pixel whose index is the
         # canonical id): read it at S0; the E map and mask at S2; all with data at S3.
+        # (Stage k's signals are named s{k}: s0 .. s3.)
         m.d.comb += [e_rd.addr.eq(Mux(parity, P, 0) + s2["i"]), e_rd.en.eq(1)]
         root3 = s3["seg"] == s3["i"]
         none3 = s3["seg"] == p.no_segment
@@ -524,7 +529,7 @@ class Select(wiring.Component):
             pm_rd.addr.eq(s2["i"]), pm_rd.en.eq(1),
             self.o.valid.eq(out_valid), self.o.payload.eq(out),
             cells.en.eq(Mux(emitting, eadv, 1)),
-            cells.r_addr.eq(Mux(emitting, Mux(ei < P, ei, 0), Mux(inp.seg < P, inp.seg, 0))),
+            cells.r_addr.eq(Mux(emitting, Mux(ei < P, ei, 0), s0_addr)),
             r_rd.addr.eq(c3.cid), r_rd.en.eq(eadv),
         ]
         # The table's one read port: S3's number while collecting, E3's while emitting.
@@ -544,7 +549,9 @@ class Select(wiring.Component):
                 with m.If(v0 & inp.last):
                     m.d.sync += state.eq(WAITSUM)
             with m.Case(WAITSUM):
-                drained = ~stage[0]["v"] & ~stage[1]["v"] & ~stage[2]["v"] & ~v4
+                drained = ~v4
+                for st in stage:
+                    drained = drained & ~st["v"]
                 with m.If(self.pcnn_summary.valid & drained):
                     m.d.sync += [psum.eq(self.pcnn_summary.payload), state.eq(EMIT),
                                  ei.eq(0), ev.eq(0), out_valid.eq(0), person_n.eq(0)]
