@@ -134,10 +134,12 @@ class TempDiff(wiring.Component):
 
         taking = (state == WAIT) | (state == IN)
         beat = depth_in_layout(self.i.payload)
-        row = Mux((state == WAIT) | beat.first, 0, py)
         gated = Signal(16)
+        # The gate's threshold for the row of the next pixel, kept in a register (row 0's is a
+        # constant): the table lookup stays off the input beat's path.
+        row_thr = Signal(16, init=dp.floor[0] if dp.floor else 0)
         if dp.floor:
-            thr = Array([Const(v, 16) for v in dp.floor])[row[:max(1, (H - 1).bit_length())]]
+            thr = Mux((state == WAIT) | beat.first, dp.floor[0], row_thr)
             m.d.comb += gated.eq(Mux(beat.depth >= thr, 0, beat.depth))
         else:
             m.d.comb += gated.eq(beat.depth)
@@ -195,17 +197,23 @@ class TempDiff(wiring.Component):
         a_j = Mux(start, 0, pos)
         a_x = Mux(start, 0, px)
         a_y = Mux(start, 0, py)
+        next_y = Mux(a_x == W - 1, a_y + 1, a_y)
         with m.If(adv):
-            m.d.sync += [pos.eq(a_j + 1), px.eq(Mux(a_x == W - 1, 0, a_x + 1)),
-                         py.eq(Mux(a_x == W - 1, a_y + 1, a_y))]
+            m.d.sync += [pos.eq(a_j + 1), px.eq(Mux(a_x == W - 1, 0, a_x + 1)), py.eq(next_y)]
+            if dp.floor:
+                table = Array([Const(v, 16) for v in dp.floor])
+                m.d.sync += row_thr.eq(table[next_y[:max(1, (H - 1).bit_length())]])
 
-        # ---- stage B (three advances on): Q(D(t)) and the stored Q(D(t-1)) of the same pixel
-        a_q = _quantise(a_depth, dp)
+        # ---- stage B (three advances on): Q(D(t)) and the stored Q(D(t-1)) of the same pixel;
+        # the depth is quantised between the first and the second register
         a_real = a_j < P
         m.d.comb += [store.r_addr.eq(Mux(a_real, a_j, 0)), store.en.eq(adv)]
-        vals = dict(q=a_q, j=a_j, x=a_x, y=a_y, real=a_real)
-        widths = dict(q=qb, j=range(jmax), x=range(W), y=range(H + 4), real=1)
+        vals = dict(q=a_depth, j=a_j, x=a_x, y=a_y, real=a_real)
+        widths = dict(q=16, j=range(jmax), x=range(W), y=range(H + 4), real=1)
         for k in range(BankedStore.LATENCY):
+            if k == 1:
+                vals["q"] = _quantise(vals["q"], dp)
+                widths["q"] = qb
             nxt = {n: Signal(widths[n], name=f"b{k}_{n}") for n in vals}
             with m.If(adv):
                 m.d.sync += [nxt[n].eq(vals[n]) for n in vals]
