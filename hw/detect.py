@@ -53,8 +53,8 @@ def check_detect(component, params, dp):
 
 def flush_cycles(params):
     """Advances :class:`TempDiff` runs after a frame's last pixel to finish its E map: the
-    window's lag (a row and a pixel), the store's read latency and three pipeline stages."""
-    return params.width + 1 + BankedStore.LATENCY + 3
+    window's lag (a row and a pixel), the store's read latency and four pipeline stages."""
+    return params.width + 1 + BankedStore.LATENCY + 4
 
 
 def _quantise(depth, dp):
@@ -260,39 +260,51 @@ class TempDiff(wiring.Component):
         dt, et = shift(ct, "t")
         dpv, ep = shift(cp, "p")
 
-        def flat_of(c, d, e):
-            hi = _max(_max(c[0], d[0]), e[0])
-            lo = _min(_min(c[1], d[1]), e[1])
-            return (hi - lo) <= dp.flat
+        def window(c, d, e):
+            return _max(_max(c[0], d[0]), e[0]), _min(_min(c[1], d[1]), e[1])
 
-        # ---- stage F: the centre's tests, written on the next advance
-        f_flat_t = Signal()
-        f_flat_p = Signal()
-        f_qt = Signal(qb)
-        f_qp = Signal(qb)
+        # ---- stage F: the window's extremes and the centre
+        names = ("hi_t", "lo_t", "hi_p", "lo_p", "qt", "qp")
+        f = {n: Signal(qb, name=f"f_{n}") for n in names}
         f_inner = Signal()
         f_wr = Signal()
         f_c = Signal(range(P))
+        (hi_t, lo_t), (hi_p, lo_p) = window(ct, dt, et), window(cp, dpv, ep)
         with m.If(adv):
             m.d.sync += [
-                f_flat_t.eq(flat_of(ct, dt, et)), f_flat_p.eq(flat_of(cp, dpv, ep)),
-                f_qt.eq(dt[2]), f_qp.eq(dpv[2]),
+                f["hi_t"].eq(hi_t), f["lo_t"].eq(lo_t), f["hi_p"].eq(hi_p), f["lo_p"].eq(lo_p),
+                f["qt"].eq(dt[2]), f["qp"].eq(dpv[2]),
                 f_inner.eq((c_x >= 2) & (c_x <= W - 1) & (c_y >= 2) & (c_y <= H - 1)),
                 f_wr.eq((c_j >= W + 1) & (c_j <= P + W)),
                 f_c.eq(c_j - (W + 1)),
             ]
-        diff = Mux(f_qt > f_qp, f_qt - f_qp, f_qp - f_qt)
-        e = have_prev & (diff > dp.thr)
+
+        # ---- stage G: the tests as flags, written on the next advance
+        g = {n: Signal(name=f"g_{n}") for n in ("flat_t", "flat_p", "big", "nearer", "inv_t",
+                                                 "inv_p", "inner", "wr")}
+        g_c = Signal(range(P))
+        qt, qp = f["qt"], f["qp"]
+        with m.If(adv):
+            m.d.sync += [
+                g["flat_t"].eq((f["hi_t"] - f["lo_t"]) <= dp.flat),
+                g["flat_p"].eq((f["hi_p"] - f["lo_p"]) <= dp.flat),
+                g["big"].eq(Mux(qt > qp, qt - qp, qp - qt) > dp.thr),
+                g["nearer"].eq(qt < qp),
+                g["inv_t"].eq(qt == dp.qmax), g["inv_p"].eq(qp == dp.qmax),
+                g["inner"].eq(f_inner), g["wr"].eq(f_wr), g_c.eq(f_c),
+            ]
+        e = have_prev & g["big"]
         if dp.flat:
-            e = e & f_inner & f_flat_t
+            e = e & g["inner"] & g["flat_t"]
             if dp.flat_prev:
-                e = e & (f_flat_p | (f_qp != dp.qmax))
+                e = e & (g["flat_p"] | ~g["inv_p"])
         if not dp.invalid_far:
-            e = e & (f_qt != dp.qmax) & (f_qp != dp.qmax)
+            e = e & ~g["inv_t"] & ~g["inv_p"]
+        f_wr, f_c = g["wr"], g_c
         e_s = Signal()
         near = Signal()
         m.d.comb += [
-            e_s.eq(e), near.eq(e & (f_qt < f_qp)),
+            e_s.eq(e), near.eq(e & g["nearer"]),
             self.e_en.eq(adv & f_wr),
             self.e_addr.eq(Mux(parity, P, 0) + f_c),
             self.e_near.eq(near), self.e_gone.eq(e_s & ~near),

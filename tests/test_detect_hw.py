@@ -104,7 +104,7 @@ def test_components_check_their_parameters():
         Select(P24, DP.replace(rule="paper"))
     with pytest.raises(ValueError):
         Detector(P24, DP.replace(floor=(1, 2, 3)))
-    assert flush_cycles(P24) == 24 + 1 + 3 + 3
+    assert flush_cycles(P24) == 24 + 1 + 3 + 4
 
 
 def test_detector_verilator_many_frames_with_stalls():
