@@ -87,8 +87,9 @@ class TempDiff(wiring.Component):
     -------
     i : In(stream.Signature(depth_in_layout))
     o : Out(stream.Signature(depth_in_layout))
-        The gated beats, to the engine. ``o.valid`` follows ``i.valid``; ``i.ready`` follows
-        ``o.ready`` while the component is not padding or flushing.
+        The gated beats, to the engine, one cycle behind ``i`` (a one-beat register slice, full
+        rate; ``i.ready`` does not depend on ``i.valid``). Input is held while the component
+        pads or flushes a frame.
     e_en, e_addr, e_near, e_gone : Out
         Writes of the E map (no backpressure: a memory's write port).
     counts : Out(ArrayLayout(diff_count_layout, 2))
@@ -133,7 +134,18 @@ class TempDiff(wiring.Component):
         n_far = Signal(16)
 
         taking = (state == WAIT) | (state == IN)
-        beat = depth_in_layout(self.i.payload)
+        # The input beat waits in a register (a one-beat slice that keeps the full rate): the
+        # pipeline advance then comes from registers only, never from the input handshake.
+        r_valid = Signal()
+        r_beat = Signal(depth_in_layout)
+        pass_on = Signal()               # the held beat goes to the engine this cycle
+        m.d.comb += [pass_on.eq(r_valid & self.o.ready & taking),
+                     self.i.ready.eq(~r_valid | (self.o.ready & taking))]
+        with m.If(self.i.ready):
+            m.d.sync += r_valid.eq(self.i.valid)
+            with m.If(self.i.valid):
+                m.d.sync += r_beat.eq(self.i.payload)
+        beat = r_beat
         gated = Signal(16)
         # The gate's threshold for the row of the next pixel, kept in a register (row 0's is a
         # constant): the table lookup stays off the input beat's path.
@@ -145,11 +157,10 @@ class TempDiff(wiring.Component):
             m.d.comb += gated.eq(beat.depth)
         acc = Signal()
         m.d.comb += [
-            self.o.valid.eq(self.i.valid & taking),
+            self.o.valid.eq(r_valid & taking),
             self.o.p.depth.eq(gated), self.o.p.first.eq(beat.first),
             self.o.p.last.eq(beat.last),
-            self.i.ready.eq(self.o.ready & taking),
-            acc.eq(self.i.valid & self.i.ready),
+            acc.eq(pass_on),
         ]
 
         adv = Signal()                   # a pixel (real, pad or flush) enters the pipeline
