@@ -12,7 +12,7 @@ import os
 import cocotb
 import numpy as np
 from cocotb_pcnn import Driver, Monitor, reset
-from scenes import mover_frames, random_frames
+from scenes import bad_framing_beats, mover_frames, random_frames
 
 from golden.params import DEFAULT, DETECT_DEFAULT
 from golden.select import detect_stream, select_cycles
@@ -84,22 +84,7 @@ async def bad_framing_is_followed(dut):
     await reset(dut)
     p = PARAMS
     good = mover_frames(p.height, p.width, 4, 9)
-    n = p.pixels
-    beats = []
-
-    def put(frame, count, last_at):
-        flat = frame.ravel()
-        for k in range(count):
-            beats.append((flat[k], k == 0, k == last_at))
-
-    beats += [(700, False, False)] * 2
-    put(good[0], n, n - 1)
-    put(good[1], 5, 4)
-    put(good[2], n, None)
-    beats += [(900, False, False)] * 3
-    put(good[3], 3, None)
-    put(good[0], n, n - 1)
-    d, f, l = (np.array(x) for x in zip(*beats))
+    d, f, l = bad_framing_beats(good, p.pixels)
     await _run(dut, d, f, l, 0.2, 0.3, 3)
 
 

@@ -12,7 +12,7 @@ import cocotb
 import numpy as np
 from cocotb.clock import Clock
 from cocotb.triggers import ReadOnly, RisingEdge
-from scenes import edge_frames, random_frames
+from scenes import bad_framing_beats, edge_frames, random_frames
 
 from golden import pcnn
 from golden.params import DEFAULT
@@ -146,22 +146,7 @@ async def bad_framing_is_flagged_and_recovered(dut):
     p = PARAMS
     rng = np.random.default_rng(9)
     good = random_frames(rng, 4, p.height, p.width)
-    n = p.pixels
-    beats = []
-
-    def put(frame, count, last_at):
-        flat = frame.ravel()
-        for k in range(count):
-            beats.append((flat[k], k == 0, k == last_at))
-
-    beats += [(700, False, False)] * 2
-    put(good[0], n, n - 1)
-    put(good[1], 5, 4)
-    put(good[2], n, None)
-    beats += [(900, False, False)] * 3
-    put(good[3], 3, None)
-    put(good[0], n, n - 1)
-    d, f, l = (np.array(x) for x in zip(*beats))
+    d, f, l = bad_framing_beats(good, p.pixels)
     want = pcnn.split_stream(d, f, l, p)
     mon = Monitor(dut, 0.3, 2)
     task = cocotb.start_soon(mon.run(len(want)))

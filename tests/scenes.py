@@ -5,7 +5,7 @@ import numpy as np
 from golden.params import DEFAULT
 
 __all__ = ["depth_of_stimulus", "spiral_path", "spiral_frame", "edge_frames", "random_frames",
-           "mover_frames"]
+           "mover_frames", "framed_beats", "bad_framing_beats"]
 
 
 def depth_of_stimulus(s, params=DEFAULT):
@@ -113,3 +113,28 @@ def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=
         d[rng.random((h, w)) < holes] = 0
         out.append(d.astype(np.uint16))
     return out
+
+
+def framed_beats(pieces):
+    """Beats ``(depth, first, last)`` from pieces, in order: ``(frame, count, last_at)`` sends the
+    first ``count`` pixels of ``frame`` with ``first`` on pixel 0 and ``last`` on pixel
+    ``last_at`` (None: nowhere); ``(value, count)`` sends ``count`` junk beats of depth
+    ``value`` without markers."""
+    beats = []
+    for piece in pieces:
+        if len(piece) == 2:
+            value, count = piece
+            beats += [(value, False, False)] * count
+            continue
+        frame, count, last_at = piece
+        flat = frame.ravel()
+        beats += [(flat[k], k == 0, k == last_at) for k in range(count)]
+    return tuple(np.array(x) for x in zip(*beats))
+
+
+def bad_framing_beats(good, n):
+    """The framing-error sequence every bench runs: junk before ``first``, a whole frame, ``last``
+    too early, ``last`` missing, junk, a ``first`` inside a frame, a whole frame (``good``: four
+    frames of ``n`` pixels)."""
+    return framed_beats([(700, 2), (good[0], n, n - 1), (good[1], 5, 4), (good[2], n, None),
+                         (900, 3), (good[3], 3, None), (good[0], n, n - 1)])

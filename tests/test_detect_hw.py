@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from scenes import mover_frames, random_frames
+from scenes import framed_beats, mover_frames, random_frames
 
 from golden.floor import NO_FLOOR
 from golden.params import DEFAULT, DETECT_DEFAULT
@@ -56,23 +56,9 @@ def test_bad_framing_is_followed():
     p = P24
     good = mover_frames(12, 24, 5, 7)
     n = p.pixels
-    beats = []
-
-    def put(frame, count, last_at):
-        flat = frame.ravel()
-        for k in range(count):
-            beats.append((flat[k], k == 0, k == last_at))
-
-    beats += [(700, False, False)] * 2
-    put(good[0], n, n - 1)
-    put(good[1], 5, 4)
-    put(good[2], n, None)
-    beats += [(900, False, False)] * 3
-    put(good[3], 30, None)
-    put(good[4], n, n - 1)
-    put(good[0], 1, 0)
-    put(good[1], n, n - 1)
-    d, f, l = (np.array(x) for x in zip(*beats))
+    d, f, l = framed_beats([(700, 2), (good[0], n, n - 1), (good[1], 5, 4), (good[2], n, None),
+                            (900, 3), (good[3], 30, None), (good[4], n, n - 1), (good[0], 1, 0),
+                            (good[1], n, n - 1)])
     want = detect_stream(d, f, l, p, DP)
     assert [w.short for w in want[0]] == [False, True, False, True, False, True, False]
     hw = run_amaranth(p, DP, d, f, l, len(want[0]), in_gap=0.2, out_stall=0.3, seed=2)
