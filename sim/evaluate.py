@@ -145,12 +145,10 @@ def detection_eval(clips, params, dp, segs=None, progress=False, floor=True):
             if k < lead:
                 warm += 1
                 continue
-            truth = clip.person[k] & (clip.depth[k] > 0)  # camera frames, before the gate
-            mask = s.mask if s.foreground_current or dp.rule == "pixel" else None
-            if mask is None:
-                # The paper's rule picked frame t-1: its mask is judged against frame t-1's truth.
-                truth = clip.person[k - 1] & (clip.depth[k - 1] > 0)
-                mask = s.mask
+            # The paper's rule may pick frame t-1: its mask is judged against that frame's truth.
+            j = k - 1 if dp.rule == "paper" and not s.foreground_current else k
+            truth = clip.person[j] & (clip.depth[j] > 0)  # camera frames, before the gate
+            mask = s.mask
             total.add(mask, truth)
             band = _band(clip.depth[k], truth)
             for g in names + ([band] if band else []):

@@ -25,8 +25,8 @@ import numpy as np
 from golden import pcnn
 from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
-__all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "SIMULATORS",
-           "STAGES"]
+__all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "frame_mismatches",
+           "SIMULATORS", "STAGES"]
 
 SIMULATORS = ("verilator", "icarus", "amaranth")
 #: top -> the stages it contains, in pipeline order
@@ -68,6 +68,41 @@ def split_results(out, sums, params):
             fr[f] = out[f][sl].reshape(p.height, p.width)
         frames.append(fr)
     return frames
+
+
+#: field of :func:`frame_mismatches` -> the stage it belongs to
+_FIELD_STAGE = {"t": "pcnn", "seg": "pcnn", "sweeps": "pcnn", "converged": "pcnn",
+                "cycles": "pcnn", "framing": "pcnn"}
+
+
+def frame_mismatches(h, frame, ref, sel, params):
+    """``{field: differing values}`` of one result frame ``h`` (from :func:`split_results`)
+    against golden: ``frame`` as ``golden.pcnn.split_stream`` cut it, ``ref`` its PCNN result,
+    ``sel`` its detection result (None for the PCNN top). All zero means bit-exact; the host,
+    the tests and the cocotb bench all judge with this one function."""
+    mm = {
+        "t": int((h["t"] != ref.t).sum()),
+        "sweeps": int(h["sweeps"] != ref.sweeps),
+        "converged": int(h["converged"] != int(ref.converged)),
+        "cycles": int(h["cycles"] - h["stalls"] != ref.cycles),
+        "framing": int((h["short"], h["long"], h["dropped"])
+                       != (int(frame.short), int(frame.long), frame.dropped)),
+    }
+    if sel is None:
+        mm["seg"] = int((h["seg"] != ref.seg).sum())
+        return mm
+    from golden.select import select_cycles
+    # Segment ids past max_segments come out as no_segment (sel.seg has that rule).
+    mm["seg"] = int((h["seg"] != sel.seg).sum())
+    mm.update({
+        "person": int((h["person"].astype(bool) != sel.mask).sum()),
+        "counts": int((h["n_near"], h["n_far"], h["fg_current"])
+                      != (sel.n_near, sel.n_far, int(sel.foreground_current))),
+        "person_pixels": int(h["person_pixels"] != sel.person_pixels),
+        "segments": int((h["segments"], h["overflow"]) != (sel.segments, int(sel.overflow))),
+        "d_cycles": int(h["d_cycles"] - h["d_stalls"] != select_cycles(params)),
+    })
+    return mm
 
 
 @dataclass
@@ -225,35 +260,22 @@ class Host:
         hw = split_results(out, sums, p)
         t = time.time()
         if self.top == "detect":
-            from golden.select import detect_stream, select_cycles
-            _, refs, sels = detect_stream(depth, first, last, p, self.dp)
+            from golden.select import detect_stream
+            cut, refs, sels = detect_stream(depth, first, last, p, self.dp)
         else:
-            refs = [pcnn.ref_pcnn(f, p) for f in frames]
+            cut = pcnn.split_stream(depth, first, last, p)
+            refs = [pcnn.ref_pcnn(f.depth, p) for f in cut]
             sels = [None] * len(refs)
         golden_seconds = time.time() - t
         reports = []
-        for k, (h, r, sel) in enumerate(zip(hw, refs, sels)):
-            mm = int((h["t"] != r.t).sum())
-            mm += int(h["sweeps"] != r.sweeps) + int(h["converged"] != int(r.converged))
-            mm += int(h["cycles"] - h["stalls"] != r.cycles)
-            mm += int(h["short"] != 0) + int(h["long"] != 0) + int(h["dropped"] != 0)
+        for k, (h, f, r, sel) in enumerate(zip(hw, cut, refs, sels)):
+            mism = dict.fromkeys(STAGES[self.top], 0)
+            for name, n in frame_mismatches(h, f, r, sel, p).items():
+                mism[_FIELD_STAGE.get(name, "detect")] += n
             busy = h["cycles"] - h["stalls"]
-            mism = {"pcnn": mm}
             cycles = {"pcnn": busy, "total": busy}
-            if sel is None:
-                mism["pcnn"] += int((h["seg"] != r.seg).sum())
-            else:
-                # Segment ids past max_segments come out as no_segment (sel.seg has that rule).
-                mism["pcnn"] += int((h["seg"] != sel.seg).sum())
-                dm = int((h["person"].astype(bool) != sel.mask).sum())
-                dm += int(h["n_near"] != sel.n_near) + int(h["n_far"] != sel.n_far)
-                dm += int(h["fg_current"] != int(sel.foreground_current))
-                dm += int(h["person_pixels"] != sel.person_pixels)
-                dm += int(h["segments"] != sel.segments) + int(h["overflow"] != sel.overflow)
-                dbusy = h["d_cycles"] - h["d_stalls"]
-                dm += int(dbusy != select_cycles(p))
-                mism["detect"] = dm
-                cycles["detect"] = dbusy
+            if sel is not None:
+                cycles["detect"] = h["d_cycles"] - h["d_stalls"]
             reports.append(FrameReport(index=k, mismatches=mism, cycles=cycles,
                                        sweeps=h["sweeps"], converged=bool(h["converged"]),
                                        stalls=h["stalls"], hw=h, ref=(r, sel)))

@@ -15,9 +15,10 @@ from cocotb_pcnn import Driver, Monitor, reset
 from scenes import bad_framing_beats, mover_frames, random_frames
 
 from golden.params import DEFAULT, DETECT_DEFAULT
-from golden.select import detect_stream, select_cycles
+from golden.select import detect_stream
 from hw.layouts import detect_out_layout, detect_summary_layout
 from hw.vsim import unpack, words_of
+from sim.host import frame_mismatches, split_results
 
 PARAMS = DEFAULT.replace(width=int(os.environ.get("PCNN_WIDTH", DEFAULT.width)),
                          height=int(os.environ.get("PCNN_HEIGHT", DEFAULT.height)))
@@ -25,29 +26,17 @@ DP = DETECT_DEFAULT.replace(**json.loads(os.environ.get("DETECT_PARAMS", "{}")))
 
 
 def check(pixels, summaries, want):
+    """Checker: the result stream cut into frames (markers and pixel count checked), then every
+    pixel and summary field against the model (``sim.host.frame_mismatches``)."""
     p, dp = PARAMS, DP
-    frames, refs, sels = want
     out = unpack(detect_out_layout(p), np.array(pixels, dtype=np.uint64))
     lay = detect_summary_layout(dp)
-    sums = unpack(lay, words_of(lay, summaries))
-    assert len(out["t"]) == len(frames) * p.pixels, "result pixel count"
-    shape = (p.height, p.width)
-    for k, (f, r, s) in enumerate(zip(frames, refs, sels)):
-        sl = slice(k * p.pixels, (k + 1) * p.pixels)
-        assert out["first"][sl][0] == 1 and out["first"][sl].sum() == 1, f"frame {k} first"
-        assert out["last"][sl][-1] == 1 and out["last"][sl].sum() == 1, f"frame {k} last"
-        assert np.array_equal(out["t"][sl].reshape(shape), r.t), f"frame {k}: t"
-        assert np.array_equal(out["seg"][sl].reshape(shape), s.seg), f"frame {k}: seg"
-        assert np.array_equal(out["person"][sl].reshape(shape).astype(bool), s.mask), \
-            f"frame {k}: person"
-        got = {n: int(sums[n][k]) for n in sums}
-        assert got["sweeps"] == r.sweeps and got["cycles"] - got["stalls"] == r.cycles, k
-        assert (got["short"], got["long"], got["dropped"]) == (f.short, f.long, f.dropped), k
-        assert (got["n_near"], got["n_far"], got["fg_current"]) == (
-            s.n_near, s.n_far, int(s.foreground_current)), f"frame {k}: counts"
-        assert got["person_pixels"] == s.person_pixels, f"frame {k}: person pixels"
-        assert (got["segments"], got["overflow"]) == (s.segments, int(s.overflow)), k
-        assert got["d_cycles"] - got["d_stalls"] == select_cycles(p), f"frame {k}: cycles"
+    hw = split_results(out, unpack(lay, words_of(lay, summaries)), p)
+    frames, refs, sels = want
+    assert len(hw) == len(frames), "frame count"
+    for k, (h, f, r, s) in enumerate(zip(hw, frames, refs, sels)):
+        mm = frame_mismatches(h, f, r, s, p)
+        assert not any(mm.values()), f"frame {k}: {mm}"
 
 
 async def _run(dut, d, f, l, gap, stall, seed):

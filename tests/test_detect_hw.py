@@ -6,10 +6,10 @@ from scenes import framed_beats, mover_frames, random_frames
 
 from golden.floor import NO_FLOOR
 from golden.params import DEFAULT, DETECT_DEFAULT
-from golden.select import detect_stream, select_cycles
+from golden.select import detect_stream
 from hw.detect import Detector, Select, TempDiff, flush_cycles
 from hw.vsim import VerilatorSim
-from sim.host import Host, beats_of, split_results
+from sim.host import Host, beats_of, frame_mismatches, split_results
 from sim.pysim import AmaranthSim
 
 P24 = DEFAULT.replace(width=24, height=12)
@@ -22,17 +22,8 @@ def check(hw, want, params, dp):
     frames, refs, sels = want
     assert len(hw) == len(frames)
     for k, (h, f, r, s) in enumerate(zip(hw, frames, refs, sels)):
-        assert np.array_equal(h["t"], r.t), f"frame {k}: t"
-        assert np.array_equal(h["seg"], s.seg), f"frame {k}: seg"
-        assert np.array_equal(h["person"].astype(bool), s.mask), f"frame {k}: person"
-        assert h["sweeps"] == r.sweeps and h["converged"] == int(r.converged), f"frame {k}"
-        assert h["cycles"] - h["stalls"] == r.cycles, f"frame {k}: pcnn cycles"
-        assert (h["short"], h["long"], h["dropped"]) == (f.short, f.long, f.dropped), k
-        assert (h["n_near"], h["n_far"], h["fg_current"]) == (
-            s.n_near, s.n_far, int(s.foreground_current)), f"frame {k}: counts"
-        assert h["person_pixels"] == s.person_pixels, f"frame {k}: person count"
-        assert (h["segments"], h["overflow"]) == (s.segments, int(s.overflow)), k
-        assert h["d_cycles"] - h["d_stalls"] == select_cycles(params), f"frame {k}: cycles"
+        mm = frame_mismatches(h, f, r, s, params)
+        assert not any(mm.values()), f"frame {k}: {mm}"
 
 
 def run_amaranth(params, dp, depth, first, last, n, **stalls):
