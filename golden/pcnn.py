@@ -335,6 +335,7 @@ class PcnnResult:
     sweeps: int
     converged: bool
     cycles: int            # busy cycles (stalls excluded)
+    s: np.ndarray | None = None   # (H, W) uint8 stimulus, passed on with the results
 
 
 def ref_pcnn(depth, params=DEFAULT, *, check=True):
@@ -359,7 +360,7 @@ def ref_pcnn(depth, params=DEFAULT, *, check=True):
         t = tr
         seg = np.where(tr < params.never, lr, params.no_segment).astype(np.int32)
     return PcnnResult(t=t, seg=seg, sweeps=sweeps, converged=converged,
-                      cycles=frame_cycles(sweeps, params))
+                      cycles=frame_cycles(sweeps, params), s=s)
 
 
 @dataclass

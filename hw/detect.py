@@ -356,17 +356,24 @@ class Select(wiring.Component):
     summary : Out(stream.Signature(detect_summary_layout(dp)))
     """
 
-    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT):
+    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT, passes=1):
         self._params, self._dp = check_detect(self, params, dp)
+        if passes not in (1, 2):
+            self._MustUse__silence = True
+            raise ValueError(f"passes must be 1 or 2, not {passes!r}")
+        self._passes = passes
         P = params.pixels
-        super().__init__({
+        ports = {
             "i": In(stream.Signature(pcnn_out_layout(params))),
             "pcnn_summary": In(stream.Signature(pcnn_summary_layout)),
             "e_en": In(1), "e_addr": In(range(2 * P)), "e_near": In(1), "e_gone": In(1),
             "counts": In(data.ArrayLayout(diff_count_layout, 2)),
             "o": Out(stream.Signature(detect_out_layout(params))),
             "summary": Out(stream.Signature(detect_summary_layout(dp))),
-        })
+        }
+        if passes == 2:
+            ports["tap"] = Out(stream.Signature(detect_out_layout(params)))
+        super().__init__(ports)
 
     def elaborate(self, platform):
         m = Module()
@@ -377,7 +384,7 @@ class Select(wiring.Component):
         cb = max(1, P.bit_length())
         cm = dp.cmax
         entry = data.StructLayout({"size": cb, "kept": cb, "hit": dp.cbits, "gone": dp.cbits})
-        cell = data.StructLayout({"cid": ib, "t": p.t_bits})
+        cell = data.StructLayout({"cid": ib, "t": p.t_bits, "s": 8})
         lo_tab, hi_tab = area_bounds(p, dp)
 
         m.submodules.ebuf = ebuf = Memory(shape=2, depth=2 * P, init=[])
@@ -421,13 +428,14 @@ class Select(wiring.Component):
         # S0 is a register: the input beat straight from the engine's output lane multiplexer,
         # with the cell address it needs already clipped (the address fans out to every bank).
         stage = []
-        prev = dict(v=v0, i=i0, seg=inp.seg, t=inp.t, last=inp.last)
+        prev = dict(v=v0, i=i0, seg=inp.seg, t=inp.t, s=inp.s, last=inp.last)
         s0_addr = Signal(range(P))
         m.d.sync += s0_addr.eq(Mux(inp.seg < P, inp.seg, 0))
         for k in range(0, 4):
             cur = {
                 "v": Signal(name=f"s{k}_v"), "i": Signal(range(P), name=f"s{k}_i"),
                 "seg": Signal(p.seg_bits, name=f"s{k}_seg"), "t": Signal(p.t_bits, name=f"s{k}_t"),
+                "s": Signal(8, name=f"s{k}_s"),
                 "last": Signal(name=f"s{k}_last"),
             }
             m.d.sync += [cur[n].eq(prev[n]) for n in cur]
@@ -460,7 +468,7 @@ class Select(wiring.Component):
         upd3 = s3["v"] & ~none3 & (cid3 != NONE)
         m.d.comb += [
             cells.w_addr.eq(s3["i"]),
-            cells.w_data.eq(Cat(Mux(none3, NONE, cid3), s3["t"])),
+            cells.w_data.eq(Cat(Mux(none3, NONE, cid3), s3["t"], s3["s"])),
             cells.w_en.eq(s3["v"]),
             r_wr.addr.eq(new_id), r_wr.data.eq(s3["i"]),
             r_wr.en.eq(s3["v"] & root3 & (new_id != NONE)),
@@ -506,7 +514,16 @@ class Select(wiring.Component):
         ev = Signal(BankedStore.LATENCY)         # cell reads in flight, one bit per stage
         ej = [Signal(range(P), name=f"ej{k}") for k in range(BankedStore.LATENCY)]
         emitting = state == EMIT
-        m.d.comb += eadv.eq(emitting & (~out_valid | self.o.ready))
+        epass = Signal()                         # 1: the second of two emit passes
+        out_ready = Signal()
+        if self._passes == 2:
+            m.d.comb += [out_ready.eq(Mux(epass, self.o.ready, self.tap.ready)),
+                         self.tap.valid.eq(out_valid & ~epass), self.tap.payload.eq(out),
+                         self.o.valid.eq(out_valid & epass)]
+        else:
+            m.d.comb += [out_ready.eq(self.o.ready), self.o.valid.eq(out_valid)]
+        final = epass if self._passes == 2 else Const(1)
+        m.d.comb += eadv.eq(emitting & (~out_valid | out_ready))
         issue = eadv & (ei < P)
         with m.If(eadv):
             m.d.sync += [ev.eq(Cat(issue, ev[:-1])), ej[0].eq(ei)]
@@ -517,20 +534,23 @@ class Select(wiring.Component):
         e4_v = Signal()
         e4_i = Signal(range(P))
         e4_t = Signal(p.t_bits)
+        e4_s = Signal(8)
         e4_none = Signal()
         with m.If(eadv):
-            m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.t),
+            m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.t), e4_s.eq(c3.s),
                          e4_none.eq(c3.cid == NONE)]
         # E5: the entry and the canonical id registered (the block RAMs' clock-to-output stays
         # off the decision's compare chains)
         e5_v = Signal()
         e5_i = Signal(range(P))
         e5_t = Signal(p.t_bits)
+        e5_s = Signal(8)
         e5_none = Signal()
         e5_root = Signal(p.seg_bits)
         got = Signal(entry)
         with m.If(eadv):
-            m.d.sync += [e5_v.eq(e4_v), e5_i.eq(e4_i), e5_t.eq(e4_t), e5_none.eq(e4_none),
+            m.d.sync += [e5_v.eq(e4_v), e5_i.eq(e4_i), e5_t.eq(e4_t), e5_s.eq(e4_s),
+                         e5_none.eq(e4_none),
                          e5_root.eq(r_rd.data), got.eq(t_rd.data)]
         lo = Array([Const(v, cb + 1) for v in lo_tab])[e5_t]
         hi = Array([Const(v, 17) for v in hi_tab])[e5_t]
@@ -551,14 +571,15 @@ class Select(wiring.Component):
             m.d.sync += [
                 out_valid.eq(e5_v),
                 out.t.eq(e5_t), out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
-                out.person.eq(person5), out.first.eq(e5_i == 0), out.last.eq(e5_i == P - 1),
+                out.person.eq(person5), out.s.eq(e5_s),
+                out.first.eq(e5_i == 0), out.last.eq(e5_i == P - 1),
             ]
-        with m.If(eadv & e5_v & person5):
+        with m.If(eadv & e5_v & person5 & final):
             m.d.sync += person_n.eq(person_n + 1)
         m.d.comb += [
             pm_wr.addr.eq(e5_i), pm_wr.data.eq(person5), pm_wr.en.eq(eadv & e5_v),
             pm_rd.addr.eq(s2["i"]), pm_rd.en.eq(1),
-            self.o.valid.eq(out_valid), self.o.payload.eq(out),
+            self.o.payload.eq(out),
             cells.en.eq(Mux(emitting, eadv, 1)),
             cells.r_addr.eq(Mux(emitting, Mux(ei < P, ei, 0), s0_addr)),
             r_rd.addr.eq(c3.cid), r_rd.en.eq(eadv),
@@ -571,7 +592,7 @@ class Select(wiring.Component):
         m.d.comb += self.pcnn_summary.ready.eq(state == WAITSUM)
         with m.If(busy):
             m.d.sync += cycles.eq(cycles + 1)
-            with m.If((collecting & ~self.i.valid) | (emitting & out_valid & ~self.o.ready)):
+            with m.If((collecting & ~self.i.valid) | (emitting & out_valid & ~out_ready)):
                 m.d.sync += stalls.eq(stalls + 1)
         with m.Switch(state):
             with m.Case(COLLECT):
@@ -588,8 +609,11 @@ class Select(wiring.Component):
                                  ei.eq(0), ev.eq(0), out_valid.eq(0), person_n.eq(0)]
                 m.d.comb += self.pcnn_summary.ready.eq(drained)
             with m.Case(EMIT):
-                with m.If(self.o.valid & self.o.ready & out.last):
-                    m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1)]
+                with m.If(out_valid & out_ready & out.last & ~final):
+                    m.d.sync += [epass.eq(1), ei.eq(0), ev.eq(0), out_valid.eq(0)]
+                with m.If(out_valid & out_ready & out.last & final):
+                    m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1),
+                                 epass.eq(0)]
                     cnt = self.counts[parity]
                     fields = {name: psum[name] for name, _ in pcnn_summary_layout}
                     fields.update({
@@ -609,36 +633,46 @@ class Select(wiring.Component):
 
 
 class Detector(wiring.Component):
-    """The detection top: depth stream in, per pixel ``(t, seg, person)`` and per frame the
+    """The detection top: depth stream in, per pixel ``(t, seg, person, s)`` and per frame the
     PCNN and detection summary out (:class:`TempDiff` -> ``PcnnEngine`` -> :class:`Select`).
+    With ``passes=2`` the selection emits each frame twice, first on ``tap`` (for the part
+    stage, ``hw/parts.py``), then on ``o``.
 
     Members
     -------
     i : In(stream.Signature(depth_in_layout))
     o : Out(stream.Signature(detect_out_layout(params)))
     summary : Out(stream.Signature(detect_summary_layout(dp)))
+    tap : Out(stream.Signature(detect_out_layout(params)))
+        Only with ``passes=2``.
     """
 
-    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT):
+    def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT, passes=1):
         self._params, self._dp = check_detect(self, params, dp)
-        super().__init__({
+        self._passes = passes
+        ports = {
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(detect_out_layout(params))),
             "summary": Out(stream.Signature(detect_summary_layout(dp))),
-        })
+        }
+        if passes == 2:
+            ports["tap"] = Out(stream.Signature(detect_out_layout(params)))
+        super().__init__(ports)
 
     def elaborate(self, platform):
         m = Module()
         p, dp = self._params, self._dp
         m.submodules.diff = diff = TempDiff(p, dp)
         m.submodules.pcnn = eng = PcnnEngine(p)
-        m.submodules.select = sel = Select(p, dp)
+        m.submodules.select = sel = Select(p, dp, passes=self._passes)
         wiring.connect(m, wiring.flipped(self.i), diff.i)
         wiring.connect(m, diff.o, eng.i)
         wiring.connect(m, eng.o, sel.i)
         wiring.connect(m, eng.summary, sel.pcnn_summary)
         wiring.connect(m, sel.o, wiring.flipped(self.o))
         wiring.connect(m, sel.summary, wiring.flipped(self.summary))
+        if self._passes == 2:
+            wiring.connect(m, sel.tap, wiring.flipped(self.tap))
         m.d.comb += [sel.e_en.eq(diff.e_en), sel.e_addr.eq(diff.e_addr),
                      sel.e_near.eq(diff.e_near), sel.e_gone.eq(diff.e_gone),
                      sel.counts.eq(diff.counts)]

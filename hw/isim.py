@@ -126,7 +126,7 @@ class IcarusSim:
     """A built Icarus model of ``top`` for ``params``; ``run`` as ``VerilatorSim.run``."""
 
     def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, dp=DETECT_DEFAULT, log=print,
-                 **_):
+                 tables=None, **_):
         if not have_icarus():
             raise ToolError("Icarus Verilog is not installed (Debian: apt-get install iverilog)")
         from .tops import top_layouts
@@ -134,7 +134,8 @@ class IcarusSim:
         self.params = params
         self.dp = dp
         self.out_layout, self.sum_layout = top_layouts(top, params, dp)
-        key = config_hash(top, repr(sorted(params.to_dict().items())),
+        from .tops import tables_key
+        key = config_hash(top, repr(sorted(params.to_dict().items())), tables_key(tables),
                           repr(sorted(dp.to_dict().items())), _TESTBENCH,
                           shutil.which("iverilog"), *design_sources())
         self.dir = BUILD / "icarus" / f"{top}-{key}"
@@ -146,7 +147,7 @@ class IcarusSim:
             self.dir.mkdir(parents=True, exist_ok=True)
             if log:
                 log(f"building Icarus model of '{top}' in {self.dir} (once per configuration)")
-            (self.dir / f"{top}.v").write_text(for_icarus(verilog_of(top, params, dp)))
+            (self.dir / f"{top}.v").write_text(for_icarus(verilog_of(top, params, dp, tables)))
             (self.dir / "tb.v").write_text(_TESTBENCH.format(
                 top=top, iw=depth_in_layout.size, ow=self.out_layout.size,
                 sw=self.sum_layout.size))

@@ -10,7 +10,8 @@ from golden.params import PcnnParams
 
 __all__ = ["depth_in_layout", "pcnn_word_layout", "pcnn_out_layout", "pcnn_summary_layout",
            "ramp_layout", "field_offsets", "detect_out_layout", "diff_count_layout",
-           "detect_summary_layout"]
+           "detect_summary_layout", "parts_out_layout", "part_label_layout",
+           "parts_summary_layout", "parts_top_summary_layout"]
 
 
 #: One depth pixel of the input stream, raster order; ``first`` on pixel 0, ``last`` on the final.
@@ -31,10 +32,12 @@ def pcnn_word_layout(params: PcnnParams):
 
 
 def pcnn_out_layout(params: PcnnParams):
-    """One pixel of the PCNN result stream: firing time and canonical segment id."""
+    """One pixel of the PCNN result stream: firing time, canonical segment id and the pixel's
+    stimulus (its depth as nearness, ``golden.pcnn.stimulus``) for the stages after it."""
     return data.StructLayout({
         "t": params.t_bits,
         "seg": params.seg_bits,
+        "s": 8,
         "first": 1,
         "last": 1,
     })
@@ -63,11 +66,13 @@ def field_offsets(layout):
 
 
 def detect_out_layout(params: PcnnParams):
-    """One pixel of the detection stage's result stream: firing time, segment id, person bit."""
+    """One pixel of the detection stage's result stream: firing time, segment id, person bit
+    and stimulus."""
     return data.StructLayout({
         "t": params.t_bits,
         "seg": params.seg_bits,
         "person": 1,
+        "s": 8,
         "first": 1,
         "last": 1,
     })
@@ -90,4 +95,40 @@ def detect_summary_layout(dp):
         "d_cycles": 32,     # selection stage: cycles from its first input pixel to its last output
         "d_stalls": 32,     # of those, cycles without input (collect) or with output held (emit)
     })
+    return data.StructLayout(fields)
+
+
+def parts_out_layout(params: PcnnParams):
+    """One pixel of the body-part top's result stream: the detection fields and the pixel's
+    body part (0 off the person) and weight (0 off the person)."""
+    return data.StructLayout({
+        "t": params.t_bits,
+        "seg": params.seg_bits,
+        "person": 1,
+        "s": 8,
+        "part": 4,
+        "weight": 8,
+        "first": 1,
+        "last": 1,
+    })
+
+
+#: One classified ROI pixel, from the part stage to the merge (raster order of the ROI).
+part_label_layout = data.StructLayout({"part": 4, "weight": 8})
+
+
+#: Per-frame summary of the body-part stage.
+parts_summary_layout = data.StructLayout({
+    "bucket": 6,        # scale bucket: (nearness sum // ROI pixels) >> 2; 0 when the ROI is empty
+    "roi_pixels": 16,   # pixels classified (person and a valid depth)
+    "near_sum": 24,     # their nearness sum
+    "p_cycles": 32,     # cycles from the first table-building pixel to the summary
+    "p_stalls": 32,     # of those, cycles without input (building) or output room (classifying)
+})
+
+
+def parts_top_summary_layout(dp):
+    """Per-frame summary of the body-part top: the detection summary, then the part stage's."""
+    fields = {name: f.shape for name, f in detect_summary_layout(dp)}
+    fields.update({name: f.shape for name, f in parts_summary_layout})
     return data.StructLayout(fields)

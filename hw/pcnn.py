@@ -380,7 +380,7 @@ class PcnnEngine(wiring.Component):
         Wg, Pg = W // N, P // N
         word = pcnn_word_layout(p)
         group = data.ArrayLayout(word, N)
-        res_layout = data.StructLayout({"t": p.t_bits, "seg": p.seg_bits})
+        res_layout = data.StructLayout({"t": p.t_bits, "seg": p.seg_bits, "s": 8})
         res_group = data.ArrayLayout(res_layout, N)
         never = p.never
         tb, lb = p.t_bits, p.seg_bits
@@ -464,7 +464,7 @@ class PcnnEngine(wiring.Component):
         last_lane = olane == N - 1
         m.d.comb += [
             self.o.valid.eq(fout.r_rdy),
-            self.o.p.t.eq(cur.t), self.o.p.seg.eq(cur.seg),
+            self.o.p.t.eq(cur.t), self.o.p.seg.eq(cur.seg), self.o.p.s.eq(cur.s),
             self.o.p.first.eq(ofirst), self.o.p.last.eq(olast),
             fout.r_en.eq(self.o.valid & self.o.ready & last_lane),
         ]
@@ -806,6 +806,7 @@ class PcnnEngine(wiring.Component):
                     m.d.comb += [
                         rg[v].t.eq(stored[v].t),
                         rg[v].seg.eq(Mux(stored[v].t == never, p.no_segment, stored[v].lab)),
+                        rg[v].s.eq(stored[v].s),
                     ]
                 m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rg)]
                 drained = ~more & (inflight == 0) & (fout.level == 0)

@@ -28,7 +28,7 @@ def _used(util, name):
 
 
 def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, freq_mhz=100,
-               seed=1, out_dir=None, log=print, dp=None):
+               seed=1, out_dir=None, log=print, dp=None, tables=None):
     """Run Yosys ``synth_ecp5`` and nextpnr; return the figures as a dict.
 
     Keys: ``luts``, ``ffs``, ``brams``, ``dsps``, ``fmax_mhz``, plus the device's totals and
@@ -38,7 +38,8 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         raise ValueError(f"unknown device {device!r}; choose from {', '.join(DEVICES)}")
     from .tops import verilog_of
     size, package, luts_total, ffs_total, ebr_total, dsp_total = DEVICES[device]
-    verilog = verilog_of(top, params) if dp is None else verilog_of(top, params, dp)
+    verilog = (verilog_of(top, params, tables=tables) if dp is None
+               else verilog_of(top, params, dp, tables))
     key = config_hash(top, device, verilog, str(freq_mhz), str(seed))
     d = Path(out_dir) if out_dir is not None else BUILD / "synth" / f"{top}-{device}-{key}"
     d.mkdir(parents=True, exist_ok=True)

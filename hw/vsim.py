@@ -76,8 +76,9 @@ def timeout_cycles(params, frames):
     return (frames + 1) * (p.max_sweeps + 2) * (p.pixels + p.width + 8) * 8
 
 
-def _sources_hash(params, dp, top, trace):
-    return config_hash(top, repr(sorted(params.to_dict().items())),
+def _sources_hash(params, dp, top, trace, tables=None):
+    from .tops import tables_key
+    return config_hash(top, repr(sorted(params.to_dict().items())), tables_key(tables),
                        repr(sorted(dp.to_dict().items())), str(trace), HARNESS,
                        str(verilator_bin_dir()), *design_sources())
 
@@ -99,17 +100,18 @@ class VerilatorSim:
     """
 
     def __init__(self, top="pcnn", params: PcnnParams = DEFAULT, *, dp=DETECT_DEFAULT, trace=None,
-                 log=print):
+                 log=print, tables=None):
         if trace not in (None, "fst", "vcd"):
             raise ValueError(f"trace must be None, 'fst' or 'vcd', not {trace!r}")
         from .tops import top_layouts
         self.top = top
         self.params = params
         self.dp = dp
+        self.tables = tables
         self.out_layout, self.sum_layout = top_layouts(top, params, dp)
         self.trace = trace
         self._log = log
-        self.dir = BUILD / "verilator" / f"{top}-{_sources_hash(params, dp, top, trace)}"
+        self.dir = BUILD / "verilator" / f"{top}-{_sources_hash(params, dp, top, trace, tables)}"
         self.exe = self.dir / "obj" / "harness"
         self.build_seconds = 0.0
         if not self.exe.exists():
@@ -123,7 +125,7 @@ class VerilatorSim:
             self._log(f"building Verilator model of '{self.top}' in {self.dir} (once per "
                       "configuration)")
         v = self.dir / f"{self.top}.v"
-        v.write_text(verilog_of(self.top, self.params, self.dp))
+        v.write_text(verilog_of(self.top, self.params, self.dp, self.tables))
         sum_words = (self.sum_layout.size + 31) // 32
         cmd = ["verilator", "--cc", "--exe", "--build", "-j", "2", "--prefix", "Vtop",
                "--top-module", self.top, *VERILATOR_ARGS, "-O3",

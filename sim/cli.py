@@ -72,6 +72,22 @@ def _load_frames(args, params):
     return depth[:args.frames], str(args.clip or demo_clip()), clip
 
 
+def _load_model(path):
+    from golden.tree import Model, ModelError
+    try:
+        return Model.load(path)
+    except ModelError as e:
+        raise UsageError(str(e)) from None
+
+
+def _focal(clip, params):
+    """The clip's focal lengths, or the SR4000's nominal ones at this frame size."""
+    from golden.features import nominal_focal
+    if clip is not None:
+        return clip.intrinsics.fx, clip.intrinsics.fy
+    return nominal_focal(params)
+
+
 def nominal_detect_params(params):
     """Detection constants for builds without a clip (Verilog, synthesis): the floor table of a
     nominal mounting (1.2 m high, pitched down 8 degrees) at the default geometry."""
@@ -93,12 +109,12 @@ def cmd_sim(args):
     from .host import Host
     params = _params(args)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    known = ("pcnn", "detect")
+    known = ("pcnn", "detect", "parts")
     unknown = [s for s in stages if s not in known]
     if unknown:
         raise UsageError(f"stage(s) not built yet: {', '.join(unknown)} (available: "
                          f"{', '.join(known)})")
-    top = "detect" if "detect" in stages else "pcnn"
+    top = "parts" if "parts" in stages else "detect" if "detect" in stages else "pcnn"
     if args.frames < 1:
         raise UsageError("--frames must be >= 1")
     trace = None
@@ -111,13 +127,20 @@ def cmd_sim(args):
     frames, source, clip = _load_frames(args, params)
     print(f"frames: {len(frames)} from {source}")
     dp = DETECT_DEFAULT
-    if top == "detect":
+    if top != "pcnn":
         from .evaluate import clip_detect_params
         dp = clip_detect_params(clip, dp) if clip is not None else dp
         print("floor gate: " + ("on, from the clip's camera mounting" if dp.floor else
                                 "off (no camera mounting recorded)"))
+    tables = None
+    if top == "parts":
+        model = _load_model(args.model)
+        fx, fy = _focal(clip, params)
+        tables = model.tables(fx, fy, params)
+        print(f"body-part tree: {args.model or 'the shipped model'} ({model.n_layers} layers), "
+              f"bins scaled for fx {fx:.1f}, fy {fy:.1f} px")
     try:
-        host = Host(args.simulator, params, top=top, dp=dp, trace=trace)
+        host = Host(args.simulator, params, top=top, dp=dp, trace=trace, tables=tables)
         rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
                        waves=args.waves)
     except FrameError as e:
@@ -127,15 +150,18 @@ def cmd_sim(args):
         print(f"waves: {args.waves}")
     _write_json(args.json, rep.to_json())
     if args.images:
-        from .images import depth_rgb, labels_rgb, mask_over, save_row
+        from .images import depth_rgb, labels_rgb, mask_over, parts_rgb, save_row
         out = Path(args.images)
         for f in rep.frames:
             row = [depth_rgb(frames[f.index]),
                    labels_rgb(f.hw["seg"], background=params.no_segment)]
-            if top == "detect":
+            if top != "pcnn":
                 row.append(mask_over(frames[f.index], f.hw["person"].astype(bool)))
+            if top == "parts":
+                row.append(parts_rgb(f.hw["part"]))
             save_row(row, out / f"frame{f.index:03d}_{top}.png")
-        what = "depth | segments" + (" | person mask" if top == "detect" else "")
+        what = "depth | segments" + (" | person mask" if top != "pcnn" else "") + (
+            " | body parts" if top == "parts" else "")
         print(f"images: {out}/frameNNN_{top}.png ({what})")
     return 0 if rep.mismatches == 0 else 1
 
@@ -256,8 +282,11 @@ def build_parser():
     p.add_argument("--standin", action="store_true", help="use the built-in stand-in scene "
                    "instead of a clip (also the default for non-default --width/--height)")
     p.add_argument("--frames", type=int, default=4, help="frames to simulate (default 4)")
-    p.add_argument("--stages", default="pcnn,detect", help="comma-separated stages: pcnn, "
-                   "or pcnn,detect (default: the whole pipeline built so far)")
+    p.add_argument("--stages", default="pcnn,detect,parts", help="comma-separated stages: "
+                   "pcnn; pcnn,detect; or pcnn,detect,parts (default: the whole pipeline built "
+                   "so far)")
+    p.add_argument("--model", default=None, help="body-part tree model file (pcnnpose train); "
+                   "default: the shipped golden/models/parts.json")
     p.add_argument("--simulator", choices=["verilator", "icarus", "amaranth"], default="verilator",
                    help="verilator (fast), icarus or amaranth (small frames)")
     _geometry(p)

@@ -30,7 +30,7 @@ __all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "frame_
 
 SIMULATORS = ("verilator", "icarus", "amaranth")
 #: top -> the stages it contains, in pipeline order
-STAGES = {"pcnn": ("pcnn",), "detect": ("pcnn", "detect")}
+STAGES = {"pcnn": ("pcnn",), "detect": ("pcnn", "detect"), "parts": ("pcnn", "detect", "parts")}
 
 
 def beats_of(frames):
@@ -71,17 +71,21 @@ def split_results(out, sums, params):
 
 
 #: field of :func:`frame_mismatches` -> the stage it belongs to
-_FIELD_STAGE = {"t": "pcnn", "seg": "pcnn", "sweeps": "pcnn", "converged": "pcnn",
+_FIELD_STAGE = {"part": "parts", "weight": "parts", "scale": "parts", "p_cycles": "parts",
+                "t": "pcnn", "seg": "pcnn", "s": "pcnn", "sweeps": "pcnn", "converged": "pcnn",
                 "cycles": "pcnn", "framing": "pcnn"}
 
 
-def frame_mismatches(h, frame, ref, sel, params):
+def frame_mismatches(h, frame, ref, sel, params, parts=None, n_layers=None):
     """``{field: differing values}`` of one result frame ``h`` (from :func:`split_results`)
     against golden: ``frame`` as ``golden.pcnn.split_stream`` cut it, ``ref`` its PCNN result,
-    ``sel`` its detection result (None for the PCNN top). All zero means bit-exact; the host,
-    the tests and the cocotb bench all judge with this one function."""
+    ``sel`` its detection result (None for the PCNN top), ``parts`` its body-part result
+    (``golden.tree.PartsResult`` of an ``n_layers`` tree; the body-part top only). All zero
+    means bit-exact; the host, the tests and the cocotb bench all judge with this one
+    function."""
     mm = {
         "t": int((h["t"] != ref.t).sum()),
+        "s": int((h["s"] != ref.s).sum()),
         "sweeps": int(h["sweeps"] != ref.sweeps),
         "converged": int(h["converged"] != int(ref.converged)),
         "cycles": int(h["cycles"] - h["stalls"] != ref.cycles),
@@ -100,8 +104,19 @@ def frame_mismatches(h, frame, ref, sel, params):
                       != (sel.n_near, sel.n_far, int(sel.foreground_current))),
         "person_pixels": int(h["person_pixels"] != sel.person_pixels),
         "segments": int((h["segments"], h["overflow"]) != (sel.segments, int(sel.overflow))),
-        "d_cycles": int(h["d_cycles"] - h["d_stalls"] != select_cycles(params)),
+        "d_cycles": int(h["d_cycles"] - h["d_stalls"]
+                        != select_cycles(params, 1 if parts is None else 2)),
     })
+    if parts is not None:
+        from golden.tree import parts_cycles
+        mm.update({
+            "part": int((h["part"] != parts.part).sum()),
+            "weight": int((h["weight"] != parts.weight).sum()),
+            "scale": int((h["bucket"], h["roi_pixels"], h["near_sum"])
+                         != (parts.bucket or 0, parts.roi_pixels, parts.near_sum)),
+            "p_cycles": int(h["p_cycles"] - h["p_stalls"]
+                            != parts_cycles(parts, n_layers, params)),
+        })
     return mm
 
 
@@ -221,12 +236,14 @@ class Host:
     params : PcnnParams
     top : "detect" (floor gate, temporal difference, PCNN, selection) or "pcnn"
     dp : DetectParams of the detection top (its floor table is a build constant)
+    tables : golden.tree.Tables of the body-part top (default: the shipped model at the
+        SR4000's nominal focal lengths; ``Model.tables(fx, fy)`` for a clip's camera)
     log : callable for progress lines, or None
     trace : None, "fst" or "vcd": build the Verilator model with tracing (for ``waves``)
     """
 
     def __init__(self, simulator="verilator", params: PcnnParams = DEFAULT, *, top="pcnn",
-                 dp=DETECT_DEFAULT, log=print, trace=None):
+                 dp=DETECT_DEFAULT, log=print, trace=None, tables=None):
         if simulator not in SIMULATORS:
             raise ValueError(f"unknown simulator {simulator!r}; choose from "
                              f"{', '.join(SIMULATORS)}")
@@ -236,15 +253,19 @@ class Host:
         self.params = params
         self.top = top
         self.dp = dp
+        if top == "parts" and tables is None:
+            from hw.tops import default_tables
+            tables = default_tables(params)
+        self.tables = tables
         if simulator == "verilator":
             from hw.vsim import VerilatorSim
-            self.backend = VerilatorSim(top, params, dp=dp, trace=trace, log=log)
+            self.backend = VerilatorSim(top, params, dp=dp, trace=trace, log=log, tables=tables)
         elif simulator == "icarus":
             from hw.isim import IcarusSim
-            self.backend = IcarusSim(top, params, dp=dp, log=log)
+            self.backend = IcarusSim(top, params, dp=dp, log=log, tables=tables)
         else:
             from .pysim import AmaranthSim
-            self.backend = AmaranthSim(top, params, dp=dp)
+            self.backend = AmaranthSim(top, params, dp=dp, tables=tables)
 
     def run(self, frames, *, in_gap=0.0, out_stall=0.0, seed=0, waves=None):
         frames = [pcnn.check_depth(np.asarray(f), self.params) for f in frames]
@@ -259,26 +280,36 @@ class Host:
                                            out_stall=out_stall, seed=seed, **kw)
         hw = split_results(out, sums, p)
         t = time.time()
-        if self.top == "detect":
-            from golden.select import detect_stream
+        partss = [None] * len(hw)
+        if self.top in ("detect", "parts"):
+            from golden.select import detect_stream, gate
             cut, refs, sels = detect_stream(depth, first, last, p, self.dp)
+            if self.top == "parts":
+                from golden.tree import classify
+                partss = [classify(gate(f.depth, self.dp), s.mask, self.tables, p)
+                          for f, s in zip(cut, sels)]
         else:
             cut = pcnn.split_stream(depth, first, last, p)
             refs = [pcnn.ref_pcnn(f.depth, p) for f in cut]
             sels = [None] * len(refs)
         golden_seconds = time.time() - t
         reports = []
-        for k, (h, f, r, sel) in enumerate(zip(hw, cut, refs, sels)):
+        n_layers = self.tables.n_layers if self.tables is not None else None
+        for k, (h, f, r, sel, prt) in enumerate(zip(hw, cut, refs, sels, partss)):
             mism = dict.fromkeys(STAGES[self.top], 0)
-            for name, n in frame_mismatches(h, f, r, sel, p).items():
+            for name, n in frame_mismatches(h, f, r, sel, p, prt, n_layers).items():
                 mism[_FIELD_STAGE.get(name, "detect")] += n
             busy = h["cycles"] - h["stalls"]
-            cycles = {"pcnn": busy, "total": busy}
+            cycles = {"pcnn": busy}
             if sel is not None:
                 cycles["detect"] = h["d_cycles"] - h["d_stalls"]
+            if prt is not None:
+                cycles["parts"] = h["p_cycles"] - h["p_stalls"]
+            # the stages overlap across frames: the slowest one sets the frame interval
+            cycles["total"] = max(cycles.values())
             reports.append(FrameReport(index=k, mismatches=mism, cycles=cycles,
                                        sweeps=h["sweeps"], converged=bool(h["converged"]),
-                                       stalls=h["stalls"], hw=h, ref=(r, sel)))
+                                       stalls=h["stalls"], hw=h, ref=(r, sel, prt)))
         return Report(simulator=self.simulator, params=p, frames=reports,
                       sim_seconds=info["seconds"], golden_seconds=golden_seconds,
                       build_seconds=getattr(self.backend, "build_seconds", 0.0),

@@ -5,7 +5,25 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-__all__ = ["depth_rgb", "labels_rgb", "mask_over", "save_row"]
+__all__ = ["depth_rgb", "labels_rgb", "mask_over", "save_row", "PART_COLOURS", "parts_rgb"]
+
+#: One colour per body part (DESIGN.md 2 order); the person's left side in cooler tones.
+PART_COLOURS = (
+    (0, 0, 0),
+    (255, 220, 60), (255, 150, 40), (200, 60, 60),      # head, neck, torso
+    (60, 120, 255), (255, 90, 200),                      # l_shoulder, r_shoulder
+    (40, 200, 255), (255, 60, 120),                      # l_elbow, r_elbow
+    (80, 255, 200), (255, 120, 60),                      # l_hand, r_hand
+    (120, 80, 255), (230, 40, 230),                      # l_hip, r_hip
+    (60, 200, 90), (200, 200, 40),                       # l_knee, r_knee
+    (40, 120, 60), (160, 110, 40),                       # l_foot, r_foot
+)
+
+
+def parts_rgb(part):
+    """Part ids (0 = not the person) -> RGB with :data:`PART_COLOURS`."""
+    lut = np.asarray(PART_COLOURS, dtype=np.uint8)
+    return lut[np.clip(np.asarray(part, dtype=np.int64), 0, len(lut) - 1)]
 
 
 def depth_rgb(depth, near=500, far=5000):

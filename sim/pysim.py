@@ -22,11 +22,12 @@ def stall_pattern(seed, prob, n=4096):
 class AmaranthSim:
     """Runs a fresh instance of ``top`` per call in ``amaranth.sim``."""
 
-    def __init__(self, top="pcnn", params=None, *, dp=None, **_):
+    def __init__(self, top="pcnn", params=None, *, dp=None, tables=None, **_):
         from golden.params import DEFAULT, DETECT_DEFAULT
         self.top = top
         self.params = DEFAULT if params is None else params
         self.dp = DETECT_DEFAULT if dp is None else dp
+        self.tables = tables
         self.out_layout, self.sum_layout = top_layouts(top, self.params, self.dp)
         self.build_seconds = 0.0
 
@@ -35,7 +36,7 @@ class AmaranthSim:
         p = self.params
         if max_cycles is None:
             max_cycles = timeout_cycles(p, frames)
-        dut = make_top(self.top, p, self.dp)
+        dut = make_top(self.top, p, self.dp, self.tables)
         gaps = stall_pattern(seed * 3 + 1, in_gap)
         ostall = stall_pattern(seed * 3 + 2, out_stall)
         sstall = stall_pattern(seed * 3 + 3, sum_stall)

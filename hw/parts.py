@@ -1,0 +1,537 @@
+"""The body-part stage (DESIGN.md 3.4; golden model: ``golden/features.py``, ``golden/tree.py``):
+a summed-area-table builder, the feature/quantiser datapath and the ROM-indexed tree, after the
+detection stage; and :class:`PartsTop`, the detection top with it joined on.
+
+Dataflow of :class:`PartsTop`::
+
+    depth -> Detector(Select emits each frame twice) --pass 1--> Parts: build the table,
+                  |                                                  classify the ROI
+                  +-----pass 2: (t, seg, person) -------> Merge <--- (part, weight) per ROI pixel
+                                                            |
+                                                  (t, seg, person, part, weight) + summary
+
+:class:`Parts`, per frame:
+
+1. *Build* (one pixel per cycle): the nearness ``n`` (the stimulus ``s`` on person pixels with
+   a valid depth, else 0) goes into the summed-area table ``I(y, x) = rowsum + I(y-1, x)`` (the
+   row above read back from the table itself), a 1-bit ROI map, the ROI count, nearness sum and
+   bounding box.
+2. *Scale*: an 8-step restoring divider gives the mean nearness; its top 6 bits are the scale
+   bucket that selects the row of the bin-geometry and threshold ROMs.
+3. *Classify*: the ROI's bounding box is scanned in raster order (one cycle per pixel); each ROI
+   pixel runs a fixed program of ``2 * (2L + 1)`` steps, two table reads per step (the table's
+   two ports): the pixel's own 1x1 box (its nearness), then each layer's two bins, four corner
+   reads per box. A pipeline behind the reads sums the corners, compares (one multiply
+   ``n(x) * A`` per ``sil`` bin) and shifts the 2-bit node indices into the leaf address; the
+   leaf ROM gives ``(part, weight)``. A 4-entry output FIFO with credits: a pixel is only
+   started when its result has room.
+"""
+
+from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed
+from amaranth.lib import data, stream, wiring
+from amaranth.lib.fifo import SyncFIFOBuffered
+from amaranth.lib.memory import Memory
+from amaranth.lib.wiring import In, Out
+
+from golden.features import OFFSET_MAX, SCALES
+from golden.params import DEFAULT, DETECT_DEFAULT
+from golden.tree import Tables
+
+from .layouts import (
+    depth_in_layout,
+    detect_out_layout,
+    detect_summary_layout,
+    part_label_layout,
+    parts_out_layout,
+    parts_summary_layout,
+    parts_top_summary_layout,
+)
+from .pcnn import check_params
+
+__all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "sat_bits",
+           "FIFO_DEPTH", "DIV_STEPS"]
+
+FIFO_DEPTH = 4
+DIV_STEPS = 8
+
+
+def sat_bits(params):
+    """Width of a table word: the sum of a whole frame of nearness 255."""
+    return (params.pixels * 255).bit_length()
+
+
+def check_tables(component, params, tables):
+    check_params(component, params)
+    if not isinstance(tables, Tables):
+        component._MustUse__silence = True
+        raise TypeError(f"tables must be golden.tree.Tables, not {tables!r}")
+    if len(tables.geometry) != SCALES:
+        component._MustUse__silence = True
+        raise ValueError(f"tables have {len(tables.geometry)} scale rows, not {SCALES}")
+    if params.width > 256 or params.height > 256:
+        component._MustUse__silence = True
+        raise ValueError("the part stage's coordinates are 8-bit: frames up to 256x256")
+    return params, tables
+
+
+class SatStore(wiring.Component):
+    """A frame-sized table in banks of ``bank_depth`` words: port A reads or writes (one
+    address, so each bank maps to one true-dual-port block RAM), port B reads. Both reads have
+    latency :attr:`LATENCY` (address, block RAM, bank output and bank multiplexer registered);
+    a write presented in cycle c is visible to reads presented from cycle c + 1 on.
+
+    Members
+    -------
+    a_addr, a_wdata, a_we : In
+    a_data : Out
+    b_addr : In
+    b_data : Out
+    """
+
+    LATENCY = 4
+
+    def __init__(self, width, depth, bank_depth=2048):
+        self._width = width
+        self._depth = depth
+        self._bank_depth = min(bank_depth, depth)
+        super().__init__({
+            "a_addr": In(range(depth)), "a_wdata": In(width), "a_we": In(1),
+            "a_data": Out(width), "b_addr": In(range(depth)), "b_data": Out(width),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        bd = self._bank_depth
+        nbanks = (self._depth + bd - 1) // bd
+        abits = (bd - 1).bit_length()
+        aa = Signal(range(self._depth))
+        ad = Signal(self._width)
+        awe = Signal()
+        ba = Signal(range(self._depth))
+        m.d.sync += [aa.eq(self.a_addr), ad.eq(self.a_wdata), awe.eq(self.a_we),
+                     ba.eq(self.b_addr)]
+        sa1, sa2 = Signal(range(nbanks)), Signal(range(nbanks))
+        sb1, sb2 = Signal(range(nbanks)), Signal(range(nbanks))
+        m.d.sync += [sa1.eq(aa >> abits), sa2.eq(sa1), sb1.eq(ba >> abits), sb2.eq(sb1)]
+        qa, qb = [], []
+        low = (lambda a: a[:abits]) if nbanks > 1 else (lambda a: a)
+        for k in range(nbanks):
+            depth_k = min(bd, self._depth - k * bd)
+            mem = Memory(shape=self._width, depth=depth_k, init=[])
+            m.submodules[f"bank{k}"] = mem
+            wr = mem.write_port()
+            ra = mem.read_port()
+            rb = mem.read_port()
+            m.d.comb += [wr.addr.eq(low(aa)), wr.data.eq(ad),
+                         wr.en.eq(awe & ((aa >> abits) == k)),
+                         ra.addr.eq(low(aa)), rb.addr.eq(low(ba))]
+            a_k = Signal(self._width, name=f"qa{k}")
+            b_k = Signal(self._width, name=f"qb{k}")
+            m.d.sync += [a_k.eq(ra.data), b_k.eq(rb.data)]
+            qa.append(a_k)
+            qb.append(b_k)
+        oa = Signal(self._width)
+        ob = Signal(self._width)
+        with m.Switch(sa2):
+            for k, q in enumerate(qa):
+                with m.Case(k):
+                    m.d.sync += oa.eq(q)
+        with m.Switch(sb2):
+            for k, q in enumerate(qb):
+                with m.Case(k):
+                    m.d.sync += ob.eq(q)
+        m.d.comb += [self.a_data.eq(oa), self.b_data.eq(ob)]
+        return m
+
+
+def _geom_layout():
+    # corner offsets: x0 - 1, x1, y0 - 1, y1 (the corners a box's sum reads), and the area
+    c = signed((OFFSET_MAX + 1).bit_length() + 1)
+    return data.StructLayout({"x0": c, "x1": c, "y0": c, "y1": c,
+                              "area": ((2 * OFFSET_MAX + 1) ** 2).bit_length()})
+
+
+class Parts(wiring.Component):
+    """The body-part stage: per frame, the detection stage's first emit pass in, per ROI pixel
+    ``(part, weight)`` out (raster order), then the summary.
+
+    Members
+    -------
+    i : In(stream.Signature(detect_out_layout(params)))
+    o : Out(stream.Signature(part_label_layout))
+    summary : Out(stream.Signature(parts_summary_layout))
+    """
+
+    def __init__(self, tables, params=DEFAULT):
+        self._params, self._tables = check_tables(self, params, tables)
+        super().__init__({
+            "i": In(stream.Signature(detect_out_layout(params))),
+            "o": Out(stream.Signature(part_label_layout)),
+            "summary": Out(stream.Signature(parts_summary_layout)),
+        })
+
+    @property
+    def steps(self):
+        """Read steps per ROI pixel: two table reads each, four per box, 2L + 1 boxes."""
+        return 2 * (2 * self._tables.n_layers + 1)
+
+    def elaborate(self, platform):
+        m = Module()
+        p, tb = self._params, self._tables
+        W, H, P = p.width, p.height, p.pixels
+        L = tb.n_layers
+        NB = 2 * L + 1                       # boxes: the pixel itself, then two per layer
+        SB = sat_bits(p)
+        gl = _geom_layout()
+        wide = signed(SB + gl.size + 4)      # comparisons: sums, n(x) * A, thresholds x area
+
+        # ---- memories
+        m.submodules.sat = sat = SatStore(SB, P)
+        m.submodules.roi = roi_mem = Memory(shape=1, depth=P, init=[])
+        roi_wr = roi_mem.write_port()
+        roi_rd = roi_mem.read_port()
+        geom_init = []
+        for k in range(SCALES):
+            geom_init.append({"x0": -1, "x1": 0, "y0": -1, "y1": 0, "area": 1})
+            for x0, x1, y0, y1, area in tb.geometry[k]:
+                geom_init.append({"x0": x0 - 1, "x1": x1, "y0": y0 - 1, "y1": y1,
+                                  "area": area})
+        m.submodules.geom = geom = Memory(shape=gl, depth=SCALES * NB, init=geom_init)
+        g_rd = geom.read_port()
+        thr_l = data.ArrayLayout(wide, 3)
+        thr_init = [[int(v) for v in tb.thr_area[k][li]] for k in range(SCALES)
+                    for li in range(L)]
+        m.submodules.thr = thr = Memory(shape=thr_l, depth=SCALES * L, init=thr_init)
+        t_rd = thr.read_port()
+        leaf_init = [int(pt) | (int(w) << 4) for pt, w in zip(tb.parts, tb.weights)]
+        m.submodules.leaf = leaf = Memory(shape=12, depth=4 ** L, init=leaf_init)
+        l_rd = leaf.read_port()
+        kinds = Const(sum(1 << li for li, k in enumerate(tb.kinds) if k == "sil"), L)
+        m.submodules.fifo = fifo = SyncFIFOBuffered(width=12, depth=FIFO_DEPTH)
+
+        BUILD, DRAIN, DIV, BASE, SCAN, STEP, SUM = range(7)
+        state = Signal(range(7), init=BUILD)
+        busy = Signal()
+        cycles = Signal(32)
+        stalls = Signal(32)
+        stalled = Signal()
+
+        # ---- build: B0 (input beat) .. B0 + LATENCY (the row above back; write)
+        inp = detect_out_layout(p)(self.i.payload)
+        m.d.comb += self.i.ready.eq(state == BUILD)
+        fire = self.i.valid & self.i.ready
+        bx = Signal(range(W))
+        by = Signal(range(H))
+        bi = Signal(range(P))
+        rowsum = Signal(SB)
+        is_roi = inp.person & (inp.s != 0)
+        n_in = Mux(is_roi, inp.s, 0)
+        row_new = Mux(bx == 0, 0, rowsum) + n_in
+        count = Signal(16)
+        nsum = Signal(SB)
+        xmin, xmax = Signal(range(W), init=W - 1), Signal(range(W))
+        ymin, ymax = Signal(range(H), init=H - 1), Signal(range(H))
+        with m.If(fire):
+            m.d.sync += [bx.eq(Mux(bx == W - 1, 0, bx + 1)), bi.eq(bi + 1),
+                         rowsum.eq(row_new)]
+            with m.If(bx == W - 1):
+                m.d.sync += by.eq(by + 1)
+            with m.If(is_roi):
+                m.d.sync += [count.eq(count + 1), nsum.eq(nsum + inp.s)]
+                with m.If(bx < xmin):
+                    m.d.sync += xmin.eq(bx)
+                with m.If(bx > xmax):
+                    m.d.sync += xmax.eq(bx)
+                with m.If(by < ymin):
+                    m.d.sync += ymin.eq(by)
+                with m.If(by > ymax):
+                    m.d.sync += ymax.eq(by)
+        # the beat's table entry waits LATENCY cycles for the entry above it
+        pipe = [(Signal(name=f"b{k}_v"), Signal(range(P), name=f"b{k}_i"),
+                 Signal(SB, name=f"b{k}_r"), Signal(name=f"b{k}_top"))
+                for k in range(SatStore.LATENCY)]
+        m.d.sync += [pipe[0][0].eq(fire), pipe[0][1].eq(bi), pipe[0][2].eq(row_new),
+                     pipe[0][3].eq(by == 0)]
+        for k in range(1, SatStore.LATENCY):
+            m.d.sync += [pipe[k][n].eq(pipe[k - 1][n]) for n in range(4)]
+        bv, bidx, brow, btop = pipe[-1]
+        building = (state == BUILD) | (state == DRAIN)
+        above = Mux(btop, 0, sat.b_data)
+        m.d.comb += [roi_wr.addr.eq(bi), roi_wr.data.eq(is_roi), roi_wr.en.eq(fire)]
+
+        # ---- classify: sequencer, I0 (step) .. I1 (geometry) .. I2 (corners) .. +LATENCY
+        # (corner data) .. (box sum) .. (compare) .. (leaf read) .. FIFO
+        bucket = Signal(range(SCALES))
+        gbase = Signal(range(SCALES * NB))
+        tbase = Signal(range(SCALES * L))
+        sx, sy, sa = Signal(range(W)), Signal(range(H + 1)), Signal(range(P + W + 1))
+        rx, ry, ra = Signal(range(W)), Signal(range(H)), Signal(range(P))
+        rv = Signal()
+        px, py = Signal(range(W)), Signal(range(H))
+        j = Signal(range(self.steps))
+        inflight = Signal(range(FIFO_DEPTH + 1))
+        can_start = (fifo.level + inflight) < FIFO_DEPTH
+        scan_done = sy > ymax
+        seen = rv & roi_rd.data
+        start = Signal()
+        done_px = Signal()            # a pixel's result goes into the FIFO this cycle
+        m.d.comb += start.eq((state == SCAN) & seen & can_start)
+        with m.If(start & ~done_px):
+            m.d.sync += inflight.eq(inflight + 1)
+        with m.Elif(~start & done_px):
+            m.d.sync += inflight.eq(inflight - 1)
+
+        def advance(x, y, a):
+            at_end = x == xmax
+            return [sx.eq(Mux(at_end, xmin, x + 1)), sy.eq(Mux(at_end, y + 1, y)),
+                    sa.eq(Mux(at_end, a + W - (xmax - xmin), a + 1))]
+
+        # the ROI map: the scan's next address, or the pixel just seen again while it waits
+        m.d.comb += roi_rd.addr.eq(Mux(seen, ra, sa))
+        issue = Signal()
+        m.d.comb += issue.eq(state == STEP)
+        box = j >> 1
+        half = j[0]
+        m.d.comb += g_rd.addr.eq(gbase + box)
+        i1 = dict(v=Signal(), x=Signal(range(W)), y=Signal(range(H)), box=Signal(range(NB)),
+                  half=Signal())
+        m.d.sync += [i1["v"].eq(issue), i1["x"].eq(px), i1["y"].eq(py), i1["box"].eq(box),
+                     i1["half"].eq(half)]
+        g = gl(g_rd.data)
+        col = Mux(i1["half"], g.x0, g.x1)
+
+        def clamp(v, top):
+            return Mux(v < -1, -1, Mux(v > top, top, v))
+
+        cx = Signal(signed(10))
+        cya, cyb = Signal(signed(10)), Signal(signed(10))
+        m.d.comb += [cx.eq(clamp(i1["x"] + col, W - 1)), cya.eq(clamp(i1["y"] + g.y1, H - 1)),
+                     cyb.eq(clamp(i1["y"] + g.y0, H - 1))]
+        i2 = dict(v=Signal(), box=Signal(range(NB)), half=Signal(), area=Signal(gl["area"].shape),
+                  cx=Signal(range(W)), cya=Signal(range(H)), cyb=Signal(range(H)),
+                  za=Signal(), zb=Signal())
+        m.d.sync += [i2["v"].eq(i1["v"]), i2["box"].eq(i1["box"]), i2["half"].eq(i1["half"]),
+                     i2["area"].eq(g.area), i2["cx"].eq(cx[:8]), i2["cya"].eq(cya[:8]),
+                     i2["cyb"].eq(cyb[:8]), i2["za"].eq((cx < 0) | (cya < 0)),
+                     i2["zb"].eq((cx < 0) | (cyb < 0))]
+        addr_a = i2["cya"] * W + i2["cx"]
+        addr_b = i2["cyb"] * W + i2["cx"]
+        # SatStore port A: the build's writes, or the classification's corner reads
+        m.d.comb += [
+            sat.a_addr.eq(Mux(building, bidx, addr_a)), sat.a_wdata.eq(brow + above),
+            sat.a_we.eq(bv & building),
+            sat.b_addr.eq(Mux(building, bi - W, addr_b)),
+        ]
+        # the step's data comes back LATENCY cycles after I2
+        dl = [dict(v=Signal(name=f"d{k}_v"), box=Signal(range(NB), name=f"d{k}_box"),
+                   half=Signal(name=f"d{k}_half"), area=Signal(gl["area"].shape,
+                                                              name=f"d{k}_area"),
+                   za=Signal(name=f"d{k}_za"), zb=Signal(name=f"d{k}_zb"))
+              for k in range(SatStore.LATENCY)]
+        src = i2
+        for st in dl:
+            m.d.sync += [st[n].eq(src[n]) for n in st]
+            src = st
+        d = dl[-1]
+        diff = Signal(signed(SB + 1))
+        m.d.comb += diff.eq(Mux(d["za"], 0, sat.a_data) - Mux(d["zb"], 0, sat.b_data))
+        # box sum: step 0 of a box holds A - B at its right column, step 1 subtracts the left
+        s7 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
+                  n=Signal(signed(SB + 2)))
+        hold = Signal(signed(SB + 1))
+        with m.If(d["v"] & ~d["half"]):
+            m.d.sync += hold.eq(diff)
+        m.d.sync += [s7["v"].eq(d["v"] & d["half"]), s7["box"].eq(d["box"]),
+                     s7["area"].eq(d["area"]), s7["n"].eq(hold - diff)]
+        # box result: the pixel's nearness (box 0), or a bin's sum with its layer's thresholds
+        lay7 = Signal(range(L))
+        m.d.comb += lay7.eq((s7["box"] - 1) >> 1)
+        m.d.comb += t_rd.addr.eq(tbase + lay7)
+        nx = Signal(8)
+        s8 = dict(v=Signal(), box=Signal(range(NB)), n=Signal(signed(SB + 2)), prod=Signal(wide))
+        with m.If(s7["v"] & (s7["box"] == 0)):
+            m.d.sync += nx.eq(s7["n"][:8])
+        m.d.sync += [s8["v"].eq(s7["v"]), s8["box"].eq(s7["box"]), s8["n"].eq(s7["n"]),
+                     s8["prod"].eq(nx * s7["area"])]
+        ta = thr_l(t_rd.data)
+        lay8 = Signal(range(L))
+        m.d.comb += lay8.eq((s8["box"] - 1) >> 1)
+        second = ~s8["box"][0]           # boxes 2, 4, ..: a layer's second bin
+        is_sil = kinds.bit_select(lay8, 1)
+        bit = Signal()
+        m.d.comb += bit.eq(s8["n"] < s8["prod"] - Mux(second, ta[1], ta[0]))
+        n1 = Signal(signed(SB + 2))
+        bit1 = Signal()
+        dd = Signal(signed(SB + 3))
+        m.d.comb += dd.eq(n1 - s8["n"])
+        level = (dd > ta[0]).as_unsigned() + (dd > ta[1]) + (dd > ta[2])
+        h = Mux(is_sil, Cat(bit, bit1), level[:2])
+        addr = Signal(2 * L)
+        leaf_v = Signal()
+        m.d.sync += leaf_v.eq(0)
+        with m.If(s8["v"] & (s8["box"] != 0)):
+            with m.If(~second):
+                m.d.sync += [n1.eq(s8["n"]), bit1.eq(bit)]
+            with m.Else():
+                m.d.sync += addr.eq(Cat(h, addr[:-2]) if L > 1 else h)
+                with m.If(s8["box"] == NB - 1):
+                    m.d.sync += leaf_v.eq(1)
+        m.d.comb += [l_rd.addr.eq(addr)]
+        leaf_v2 = Signal()
+        m.d.sync += leaf_v2.eq(leaf_v)
+        m.d.comb += [fifo.w_data.eq(l_rd.data), fifo.w_en.eq(leaf_v2), done_px.eq(leaf_v2),
+                     self.o.valid.eq(fifo.r_rdy), self.o.payload.eq(fifo.r_data),
+                     fifo.r_en.eq(self.o.ready)]
+
+        # ---- control
+        sum_valid = Signal()
+        sum_data = Signal(parts_summary_layout)
+        m.d.comb += [self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data)]
+        rem = Signal(SB)
+        quo = Signal(8)
+        dstep = Signal(range(DIV_STEPS))
+        with m.If(busy):
+            m.d.sync += cycles.eq(cycles + 1)
+            with m.If(stalled):
+                m.d.sync += stalls.eq(stalls + 1)
+        # stalls: no input beat while building; a ROI pixel waiting for output room; the scan
+        # and the pipeline done, with results still waiting to be taken
+        m.d.comb += stalled.eq(((state == BUILD) & ~self.i.valid)
+                               | ((state == SCAN) & seen & ~can_start)
+                               | ((state == SCAN) & scan_done & ~rv & (inflight == 0)
+                                  & (fifo.level != 0)))
+        pipe_busy = Cat(*[st[0] for st in pipe]).any()
+        with m.Switch(state):
+            with m.Case(BUILD):
+                with m.If(fire & ~busy):
+                    m.d.sync += [busy.eq(1), cycles.eq(1), stalls.eq(0)]
+                with m.If(fire & inp.last):
+                    m.d.sync += state.eq(DRAIN)
+            with m.Case(DRAIN):
+                with m.If(~pipe_busy):
+                    m.d.sync += [state.eq(DIV), rem.eq(nsum), quo.eq(0),
+                                 dstep.eq(DIV_STEPS - 1)]
+            with m.Case(DIV):
+                sh = Signal(SB + DIV_STEPS)
+                m.d.comb += sh.eq(count << dstep)
+                with m.If(rem >= sh):
+                    m.d.sync += [rem.eq(rem - sh), quo.eq(quo | (1 << dstep))]
+                m.d.sync += dstep.eq(dstep - 1)
+                with m.If(dstep == 0):
+                    m.d.sync += state.eq(BASE)
+            with m.Case(BASE):
+                k = Mux(count == 0, 0, quo >> 2)
+                m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
+                             sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
+                             sa.eq(ymin * W + xmin), rv.eq(0), state.eq(SCAN)]
+            with m.Case(SCAN):
+                with m.If(start):
+                    m.d.sync += [px.eq(rx), py.eq(ry), j.eq(0), rv.eq(0), state.eq(STEP)]
+                    m.d.sync += advance(rx, ry, ra)
+                with m.Elif(~seen):
+                    with m.If(~scan_done):
+                        m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
+                        m.d.sync += advance(sx, sy, sa)
+                    with m.Else():
+                        m.d.sync += rv.eq(0)
+                        with m.If(~rv & (inflight == 0) & (fifo.level == 0) & ~start):
+                            m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
+                            m.d.sync += [sum_data.bucket.eq(bucket),
+                                         sum_data.roi_pixels.eq(count),
+                                         sum_data.near_sum.eq(nsum),
+                                         sum_data.p_cycles.eq(cycles + 1),
+                                         sum_data.p_stalls.eq(stalls)]
+            with m.Case(STEP):
+                m.d.sync += j.eq(j + 1)
+                with m.If(j == self.steps - 1):
+                    m.d.sync += state.eq(SCAN)
+            with m.Case(SUM):
+                with m.If(self.summary.ready):
+                    m.d.sync += [sum_valid.eq(0), state.eq(BUILD), busy.eq(0), bx.eq(0),
+                                 by.eq(0), bi.eq(0), count.eq(0), nsum.eq(0),
+                                 xmin.eq(W - 1), xmax.eq(0), ymin.eq(H - 1), ymax.eq(0)]
+        return m
+
+
+class Merge(wiring.Component):
+    """Joins the detection stage's second emit pass with the part labels: a person pixel with
+    a valid depth waits for its label; every other pixel gets part 0.
+
+    Members
+    -------
+    i : In(stream.Signature(detect_out_layout(params)))
+    labels : In(stream.Signature(part_label_layout))
+    o : Out(stream.Signature(parts_out_layout(params)))
+    """
+
+    def __init__(self, params=DEFAULT):
+        self._params = params
+        super().__init__({
+            "i": In(stream.Signature(detect_out_layout(params))),
+            "labels": In(stream.Signature(part_label_layout)),
+            "o": Out(stream.Signature(parts_out_layout(params))),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        px = detect_out_layout(self._params)(self.i.payload)
+        lab = part_label_layout(self.labels.payload)
+        roi = px.person & (px.s != 0)
+        have = ~roi | self.labels.valid
+        m.d.comb += [
+            self.o.valid.eq(self.i.valid & have),
+            self.i.ready.eq(self.o.ready & have),
+            self.labels.ready.eq(self.o.ready & self.i.valid & roi),
+            self.o.p.t.eq(px.t), self.o.p.seg.eq(px.seg), self.o.p.person.eq(px.person),
+            self.o.p.s.eq(px.s),
+            self.o.p.part.eq(Mux(roi, lab.part, 0)), self.o.p.weight.eq(Mux(roi, lab.weight, 0)),
+            self.o.p.first.eq(px.first), self.o.p.last.eq(px.last),
+        ]
+        return m
+
+
+class PartsTop(wiring.Component):
+    """The body-part top: depth stream in; per pixel ``(t, seg, person, part, weight)`` and per
+    frame the detection and part-stage summary out.
+
+    Members
+    -------
+    i : In(stream.Signature(depth_in_layout))
+    o : Out(stream.Signature(parts_out_layout(params)))
+    summary : Out(stream.Signature(parts_top_summary_layout(dp)))
+    """
+
+    def __init__(self, tables, params=DEFAULT, dp=DETECT_DEFAULT):
+        from .detect import check_detect
+        self._params, self._dp = check_detect(self, params, dp)
+        check_tables(self, params, tables)
+        self._tables = tables
+        super().__init__({
+            "i": In(stream.Signature(depth_in_layout)),
+            "o": Out(stream.Signature(parts_out_layout(params))),
+            "summary": Out(stream.Signature(parts_top_summary_layout(dp))),
+        })
+
+    def elaborate(self, platform):
+        from .detect import Detector
+        m = Module()
+        p, dp = self._params, self._dp
+        m.submodules.detect = det = Detector(p, dp, passes=2)
+        m.submodules.parts = parts = Parts(self._tables, p)
+        m.submodules.merge = merge = Merge(p)
+        wiring.connect(m, wiring.flipped(self.i), det.i)
+        wiring.connect(m, det.tap, parts.i)
+        wiring.connect(m, det.o, merge.i)
+        wiring.connect(m, parts.o, merge.labels)
+        wiring.connect(m, merge.o, wiring.flipped(self.o))
+        # one summary per frame: both halves, when both are there
+        both = det.summary.valid & parts.summary.valid
+        ds = detect_summary_layout(dp)(det.summary.payload)
+        ps = parts_summary_layout(parts.summary.payload)
+        out = parts_top_summary_layout(dp)(self.summary.payload)
+        m.d.comb += [self.summary.valid.eq(both),
+                     det.summary.ready.eq(self.summary.ready & both),
+                     parts.summary.ready.eq(self.summary.ready & both)]
+        m.d.comb += [out[name].eq(ds[name]) for name, _ in detect_summary_layout(dp)]
+        m.d.comb += [out[name].eq(ps[name]) for name, _ in parts_summary_layout]
+        return m
