@@ -211,9 +211,10 @@ def leaf_addresses(n, tables: Tables, ys, xs, k):
     return addr
 
 
-def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT):
+def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT, bucket=None):
     """Label the ROI pixels of one frame (``mask``: the person mask; pixels without a valid
-    depth are not in the ROI)."""
+    depth are not in the ROI). ``bucket`` forces a scale bucket (for experiments: the hardware
+    always uses the frame's own)."""
     n = nearness(depth, mask, params)
     h, w = n.shape
     part = np.zeros((h, w), dtype=np.uint8)
@@ -221,6 +222,8 @@ def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT):
     leaf = np.full((h, w), -1, dtype=np.int32)
     k = scale_bucket(n)
     roi = n > 0
+    if k is not None and bucket is not None:
+        k = int(bucket)
     if k is None:
         return PartsResult(part, weight, leaf, None, 0, 0)
     ys, xs = np.nonzero(roi)

@@ -35,7 +35,7 @@ from amaranth.lib.wiring import In, Out
 
 from golden.features import OFFSET_MAX, SCALES
 from golden.params import DEFAULT, DETECT_DEFAULT
-from golden.tree import Tables
+from golden.tree import Tables, steps_per_pixel
 
 from .layouts import (
     depth_in_layout,
@@ -173,7 +173,7 @@ class Parts(wiring.Component):
     @property
     def steps(self):
         """Read steps per ROI pixel: two table reads each, four per box, 2L + 1 boxes."""
-        return 2 * (2 * self._tables.n_layers + 1)
+        return steps_per_pixel(self._tables.n_layers)
 
     def elaborate(self, platform):
         m = Module()

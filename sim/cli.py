@@ -229,10 +229,72 @@ def _detect_overrides(pairs):
     return out
 
 
+def cmd_train(args):
+    from tqdm import tqdm
+
+    from golden.tree import MAX_LAYERS
+
+    from .evaluate import clip_paths
+    from .parts_eval import part_frames, train_model
+    if not 1 <= args.layers <= MAX_LAYERS:
+        raise UsageError(f"--layers must be 1..{MAX_LAYERS}, not {args.layers}")
+    if args.per_frame < 1:
+        raise UsageError("--per-frame must be >= 1")
+    clips = clip_paths(args.data, "train")
+    frames = part_frames(clips, progress=True)
+    print(f"train: {len(frames)} frames of {len(clips)} training clip(s) from {args.data}")
+    bar = tqdm(total=args.layers, desc="layers", unit="layer")
+    model = train_model(frames, layers=args.layers, seed=args.seed, per_frame=args.per_frame,
+                        log=tqdm.write, progress=lambda k, n: bar.update(1))
+    bar.close()
+    model.training["data"] = str(args.data)
+    path = model.save(args.out)
+    tr = model.training
+    print(f"wrote {path}: {model.n_layers} layers, {4 ** model.n_layers} leaves "
+          f"({tr['leaves_empty']} empty, given their parent's class), {tr['pixels']} training "
+          f"pixels, {tr['seconds']} s")
+    _write_json(args.json, {"model": str(path), "training": tr})
+    return 0
+
+
+def _eval_parts(args):
+    from golden.tree import Model, ModelError
+
+    from .evaluate import clip_paths
+    from .parts_eval import layer_sweep, part_frames, parts_eval, plots
+    try:
+        model = Model.load(args.model)
+    except ModelError as e:
+        raise UsageError(str(e)) from None
+    split = None if args.split == "all" else args.split
+    test = part_frames(clip_paths(args.data, split), roi=args.roi, progress=True)
+    need_train = args.baseline or args.plots
+    train = part_frames(clip_paths(args.data, "train"), progress=True) if need_train else None
+    print(f"eval parts: {len(test)} frames of split {args.split} from {args.data}, model "
+          f"{args.model or 'shipped'} ({model.n_layers} layers), ROI {args.roi}")
+    res = parts_eval(train, test, model, baseline=args.baseline)
+    res.update({"task": "parts", "split": args.split, "data": str(args.data), "roi": args.roi,
+                "model": str(args.model or "shipped")})
+    print(f"mean per-part accuracy {res['mean']} (pixel accuracy {res['pixel_accuracy']}, "
+          f"{res['pixels']} pixels)" + (f"; forest baseline {res['baseline']['mean']}"
+                                        if "baseline" in res else ""))
+    for name, acc in res["per_part"].items():
+        b = f"  forest {res['baseline']['per_part'][name]}" if "baseline" in res else ""
+        print(f"  {name:>10}: {acc}{b}")
+    if args.plots:
+        res["layer_sweep"] = layer_sweep(train, test, model)
+        for p in plots(args.plots, res["layer_sweep"], res):
+            print(f"wrote {p}")
+    _write_json(args.json, res)
+    return 0
+
+
 def cmd_eval(args):
     from golden.params import DEFAULT, DETECT_DEFAULT
 
     from .evaluate import clip_paths, detection_eval
+    if args.task == "parts":
+        return _eval_parts(args)
     split = None if args.split == "all" else args.split
     try:
         dp = DETECT_DEFAULT.replace(**_detect_overrides(args.set))
@@ -317,8 +379,9 @@ def build_parser():
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("eval", help="measure accuracy on rendered clips with ground truth")
-    p.add_argument("--task", required=True, choices=["detection"],
-                   help="detection: person mask precision/recall (docs/detection.md)")
+    p.add_argument("--task", required=True, choices=["detection", "parts"],
+                   help="detection: person mask precision/recall (docs/detection.md); parts: "
+                   "per-part pixel accuracy and confusion (docs/parts.md)")
     p.add_argument("--data", required=True, help="folder of clips (pcnnpose render) or one clip")
     p.add_argument("--split", default="test", help="clips of this split only: test "
                    "(default, held-out subjects), train, or all")
@@ -326,8 +389,29 @@ def build_parser():
                    help="override a detection constant (golden.params.DetectParams), e.g. "
                    "--set carry=false --set thr=0; repeatable")
     p.add_argument("--no-floor", action="store_true", help="switch the floor gate off")
+    p.add_argument("--model", default=None, help="parts: the tree model (default: the shipped "
+                   "golden/models/parts.json)")
+    p.add_argument("--roi", choices=["truth", "detected"], default="truth", help="parts: "
+                   "classify the true person pixels (default: the classifier alone) or the "
+                   "golden detection's mask")
+    p.add_argument("--baseline", action="store_true", help="parts: also train and score the "
+                   "Shotton-style forest (golden/forest.py) on the same pixels")
+    p.add_argument("--plots", default=None, help="parts: write Fig. 7 and Fig. 8 (PNG) here "
+                   "(Fig. 8 compares with the baseline when --baseline is given)")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("train", help="train the body-part tree on a rendered dataset's "
+                       "training split")
+    p.add_argument("--data", required=True, help="folder of clips (pcnnpose render --preset "
+                   "paper)")
+    p.add_argument("--out", required=True, help="model file to write (JSON)")
+    p.add_argument("--layers", type=int, default=6, help="tree layers, 1..6 (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="pixel sampling seed (default 0)")
+    p.add_argument("--per-frame", type=int, default=300, help="training pixels drawn per "
+                   "frame (default 300)")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("bench", help="measure golden, co-simulation and renderer speed")
     p.add_argument("--frames", type=int, default=8, help="frames per measurement (default 8)")
