@@ -25,10 +25,55 @@ def test_sim_writes_the_json_fields(tmp_path, capsys):
                 "simulator", "sim_seconds", "sim_frames_per_s"):
         assert key in j
     assert j["frames"] == 2 and j["mismatches"] == 0 and j["simulator"] == "verilator"
-    assert set(j["cycles_per_frame"]) == {"pcnn", "detect", "total"}
-    assert j["stages"] == ["pcnn", "detect"] and j["mismatches_by_stage"]["detect"] == 0
-    assert len(list(img.glob("*_detect.png"))) == 2
+    assert set(j["cycles_per_frame"]) == {"pcnn", "detect", "parts", "total"}
+    assert j["stages"] == ["pcnn", "detect", "parts"] and j["mismatches_by_stage"]["parts"] == 0
+    assert len(list(img.glob("*_parts.png"))) == 2
     assert "RESULT: bit-exact" in capsys.readouterr().out
+
+
+def test_sim_detection_stages(tmp_path):
+    out = tmp_path / "s.json"
+    assert main(["sim", "--frames", "2", *SMALL, "--stages", "pcnn,detect", "--json",
+                 str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert j["stages"] == ["pcnn", "detect"] and set(j["cycles_per_frame"]) == {
+        "pcnn", "detect", "total"}
+
+
+def _tiny_paper(tmp_path):
+    import argparse
+
+    from sim.render_cmd import render
+    data = tmp_path / "paper"
+    render(argparse.Namespace(out=str(data), preset="paper", clips=4, frames=3, mocap=None,
+                              seed=0, lead_in=0))
+    return data
+
+
+def test_train_and_eval_parts(tmp_path, capsys):
+    """Train a small tree on 3 training clips, evaluate it on the test clip with the forest
+    baseline and the plots; the JSON fields of DESIGN.md 7."""
+    data = _tiny_paper(tmp_path)
+    model = tmp_path / "m.json"
+    assert main(["train", "--data", str(data), "--out", str(model), "--layers", "2",
+                 "--per-frame", "200"]) == 0
+    m = json.loads(model.read_text())
+    assert m["format"] == "pcnnpose-parts-tree" and len(m["parts"]) == 16
+    out = tmp_path / "e.json"
+    plots = tmp_path / "plots"
+    assert main(["eval", "--task", "parts", "--data", str(data), "--model", str(model),
+                 "--baseline", "--plots", str(plots), "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    names = ["head", "neck", "torso", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow",
+             "l_hand", "r_hand", "l_hip", "r_hip", "l_knee", "r_knee", "l_foot", "r_foot"]
+    assert list(j["per_part"]) == names
+    assert len(j["confusion"]) == 15 and all(len(r) == 15 for r in j["confusion"])
+    assert j["frames"] == 3 and 0 < j["mean"] < 1
+    assert sum(map(sum, j["confusion"])) == j["pixels"]
+    assert list(j["baseline"]["per_part"]) == names and j["baseline"]["memory"]["total_bytes"] > 0
+    assert [r["layers"] for r in j["layer_sweep"]] == [1, 2]
+    assert (plots / "fig7_layers.png").stat().st_size > 1000
+    assert (plots / "fig8_parts.png").stat().st_size > 1000
 
 
 def test_sim_pcnn_stage_alone(tmp_path):
@@ -65,6 +110,11 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
     (["eval", "--task", "detection", "--data", ".", "--set", "nope=1"], "--set"),
     (["eval", "--task", "detection", "--data", ".", "--set", "carry=maybe"], "true or false"),
     (["eval", "--task", "detection", "--data", ".", "--set", "thr=x"], "integer"),
+    (["eval", "--task", "parts", "--data", ".", "--model", "/nonexistent.json"],
+     "no such model"),
+    (["train", "--data", "/nonexistent", "--out", "/tmp/m.json"], "neither a clip file"),
+    (["train", "--data", ".", "--out", "/tmp/m.json", "--layers", "7"], "--layers"),
+    (["sim", "--model", "/nonexistent.json"], "no such model"),
 ])
 def test_eval_bad_usage(argv, message, capsys):
     assert main(argv) == 2
