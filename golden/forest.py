@@ -18,10 +18,10 @@ What is Shotton's method here
 Offsets. A candidate's ``u = (u_x, u_y)`` is stored in mm (int16): the displacement on the body
 at the pixel's depth. The probe is ``(x + fx * u_x / d(x), y + fy * u_y / d(x))`` rounded to the
 nearest pixel (``floor(. + 0.5)``), so Shotton's pixel x mm offset is ``(fx * u_x, fy * u_y)``
-(the two focal lengths of this camera differ by 5 %). Offsets are drawn uniformly over the disc
-``|u| <= max_offset_mm`` (default 1000 mm, i.e. up to ~220 px x 1 m, ~0.22 "pixel metres" x
-1000), rounded to whole mm; with probability ``unary_prob`` (default 0.5) ``v = 0``, making the
-feature ``d(x + u / d(x)) - d(x)``, a depth relative to the pixel's own.
+(the paper preset's two focal lengths differ by 5 %). Offsets are drawn uniformly over the disc
+``|u| <= max_offset_mm`` (default 1000 mm, i.e. up to ~220 px x 1 m = 220 pixel metres in
+Shotton's units), rounded to whole mm; with probability ``unary_prob`` (default 0.5)
+``v = 0``, making the feature ``d(x + u / d(x)) - d(x)``, a depth relative to the pixel's own.
 
 What is not
 -----------
@@ -31,12 +31,14 @@ What is not
   feature subsampling (``max_features`` of the pool at each split; scikit-learn keeps drawing
   past ``max_features`` if all drawn ones are constant at the node) stands in for the per-node
   draw. With ``kind="random"`` (``RandomForestClassifier``) each drawn feature's threshold is the
-  best one; with ``kind="extra"`` (``ExtraTreesClassifier``) one uniform random threshold per
-  drawn feature, nearer Shotton's random threshold candidates but with one instead of many.
-* Data. Shotton trains each tree on its own random 2000 pixels of each of ~300k images; here
-  all trees share the pixel set of our tree (per tree a bootstrap resample when
-  ``bootstrap=True``), and pixels are weighted by ``1 / N_b`` (``class_weight="balanced"``,
-  as our tree's eq. 7 normalisation), which Shotton does not do in training.
+  best one; with ``kind="extra"`` (``ExtraTreesClassifier``, the default) one threshold per
+  drawn feature, uniform between its minimum and maximum over the node's pixels: nearer
+  Shotton's random threshold candidates, but one per feature instead of many.
+* Data. Shotton trains each tree on its own random 2000 pixels per image of hundreds of
+  thousands of synthetic images; here all trees share the pixel set of our tree (~300 pixels
+  of each of ~1200 frames; per tree a bootstrap resample when ``bootstrap=True``), and pixels
+  are weighted by ``1 / N_b`` (``class_weight="balanced"``, as our tree's eq. 7
+  normalisation), which the CVPR paper's training objective does not do.
 * Leaves hold ``round(255 * P(b | leaf))`` as 15 x uint8 (the stored model,
   :meth:`Forest.memory_report`), and :meth:`Forest.predict` sums exactly these quantised
   distributions (ties: the lower label), not scikit-learn's float ones. No mean-shift joint
@@ -125,7 +127,8 @@ def _pixel_terms(vol, fx, fy, f, y, x):
 def depth_feature(frame, y, x, u, v):
     """Shotton's ``f(x; u, v)`` (int32) at pixels ``(y, x)`` of one FrameData, ``u = (u_x,
     u_y)`` and ``v`` in mm (see the module docstring). Arguments broadcast: ``y, x`` of shape
-    (n,) with ``u, v`` of shape (2,) give (n,)."""
+    (n,) with ``u, v`` of shape (2,) give (n,). The pixels are meant to be on the ROI (as
+    :func:`golden.train.pixel_set` draws them); off it ``d(x)`` is BACKGROUND too."""
     vol, fx, fy = _volume([frame])
     y = np.asarray(y, dtype=np.int64)
     x = np.asarray(x, dtype=np.int64)
@@ -320,8 +323,10 @@ def train_forest(ps: PixelSet, trees=3, max_depth=20, candidates=DEFAULT_CANDIDA
     the default 1500). ``log(str)`` gets a few progress lines.
 
     The defaults (1500 candidates, extra trees, a third of the pool per split, no bootstrap)
-    scored best on a validation split of the training clips (subjects S04 and S06 held out)
-    among: 500/1000 candidates, random/extra, sqrt/100/300/500/all features per split."""
+    scored best (with 1000 candidates and all of them per split, within the seed-to-seed
+    spread, and faster) on a validation split of the paper preset's training clips (subjects
+    S04 and S06 held out), among 500/1000/1500 candidates, random/extra trees, sqrt/100/300/
+    500/all candidates per split, with and without bootstrap."""
     from sklearn.ensemble import ExtraTreesClassifier, RandomForestClassifier
 
     if len(ps) == 0:

@@ -120,7 +120,9 @@ class SatStore(wiring.Component):
             mem = Memory(shape=self._width, depth=depth_k, init=[])
             m.submodules[f"bank{k}"] = mem
             wr = mem.write_port()
-            ra = mem.read_port()
+            # transparent: port A's read and write then map to one block-RAM port (the
+            # part stage never reads and writes port A in the same cycle)
+            ra = mem.read_port(transparent_for=(wr,))
             rb = mem.read_port()
             m.d.comb += [wr.addr.eq(low(aa)), wr.data.eq(ad),
                          wr.en.eq(awe & ((aa >> abits) == k)),
@@ -183,7 +185,8 @@ class Parts(wiring.Component):
         NB = 2 * L + 1                       # boxes: the pixel itself, then two per layer
         SB = sat_bits(p)
         gl = _geom_layout()
-        wide = signed(SB + gl.size + 4)      # comparisons: sums, n(x) * A, thresholds x area
+        # comparisons: box sums (< 2**SB), n(x) * A and thresholds x area (< 2**(8 + area bits))
+        wide = signed(max(SB, 8 + gl["area"].shape.width) + 2)
 
         # ---- memories
         m.submodules.sat = sat = SatStore(SB, P)

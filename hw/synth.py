@@ -1,6 +1,9 @@
 """Synthesis and place-and-route of a top for an ECP5 device with YoWASP Yosys + nextpnr.
 
-The design's ports are left to nextpnr to place; the figures are those of the core.
+The design's ports are left to nextpnr to place; the figures are those of the core. A top whose
+ports outnumber the package's pins (the body-part top's summary is some 330 bits) is wrapped in
+:class:`SummaryShell`, which reads the summary out 32 bits at a time through a word select:
+every summary bit still reaches a pin, so nothing is optimised away.
 """
 
 import json
@@ -11,7 +14,54 @@ from golden.params import DEFAULT, PcnnParams
 
 from .toolchain import BUILD, config_hash, run_tool
 
-__all__ = ["DEVICES", "synthesize"]
+__all__ = ["DEVICES", "synthesize", "SummaryShell", "MAX_PORT_BITS"]
+
+#: Port bits above which :func:`synthesize` wraps the top in :class:`SummaryShell` (the
+#: CABGA381 package has 365 user pins, some of them taken by configuration).
+MAX_PORT_BITS = 300
+
+
+def _shell_class():
+    from amaranth.hdl import Array, Module
+    from amaranth.lib import wiring
+    from amaranth.lib.wiring import In, Out
+
+    class SummaryShell(wiring.Component):
+        """``top`` with its summary stream read out as 32-bit words: ``sum_valid``,
+        ``sum_ready``, ``sum_sel`` (word index) and ``sum_word``."""
+
+        def __init__(self, top):
+            self._top = top
+            self._words = (top.summary.payload.shape().size + 31) // 32
+            sig = top.signature.members
+            super().__init__({
+                "i": sig["i"], "o": sig["o"],
+                "sum_valid": Out(1), "sum_ready": In(1),
+                "sum_sel": In(range(self._words)), "sum_word": Out(32),
+            })
+
+        def elaborate(self, platform):
+            m = Module()
+            m.submodules.top = top = self._top
+            wiring.connect(m, wiring.flipped(self.i), top.i)
+            wiring.connect(m, top.o, wiring.flipped(self.o))
+            flat = top.summary.payload.as_value()
+            words = Array(flat[32 * k:32 * (k + 1)] for k in range(self._words))
+            m.d.comb += [self.sum_valid.eq(top.summary.valid),
+                         top.summary.ready.eq(self.sum_ready),
+                         self.sum_word.eq(words[self.sum_sel])]
+            return m
+
+    return SummaryShell
+
+
+def SummaryShell(top):  # noqa: N802 - a class built on first use (Amaranth imports lazily)
+    return _shell_class()(top)
+
+
+def _port_bits(component):
+    from amaranth.hdl import Value
+    return sum(len(Value.cast(v)) for _, _, v in component.signature.flatten(component))
 
 #: name -> (nextpnr size flag, package, LUT4s, FFs, EBRs, MULT18s) from the ECP5 family data sheet
 DEVICES = {
@@ -36,10 +86,8 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
     """
     if device not in DEVICES:
         raise ValueError(f"unknown device {device!r}; choose from {', '.join(DEVICES)}")
-    from .tops import verilog_of
     size, package, luts_total, ffs_total, ebr_total, dsp_total = DEVICES[device]
-    verilog = (verilog_of(top, params, tables=tables) if dp is None
-               else verilog_of(top, params, dp, tables))
+    verilog = _verilog(top, params, dp, tables)
     key = config_hash(top, device, verilog, str(freq_mhz), str(seed))
     d = Path(out_dir) if out_dir is not None else BUILD / "synth" / f"{top}-{device}-{key}"
     d.mkdir(parents=True, exist_ok=True)
@@ -85,3 +133,18 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
     res["luts_pct"] = round(100 * res["luts"] / luts_total, 2)
     res["brams_pct"] = round(100 * res["brams"] / ebr_total, 2)
     return res
+
+
+def _verilog(top, params, dp, tables):
+    """The top's Verilog, in :class:`SummaryShell` when its ports would not fit the pins."""
+    import os
+
+    from amaranth.back import verilog
+
+    from .tops import make_top
+    os.environ.setdefault("AMARANTH_USE_YOSYS", "builtin")
+    kw = {} if dp is None else {"dp": dp}
+    comp = make_top(top, params, tables=tables, **kw)
+    if _port_bits(comp) > MAX_PORT_BITS:
+        comp = SummaryShell(comp)
+    return verilog.convert(comp, name=top, emit_src=False)

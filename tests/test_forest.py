@@ -130,15 +130,22 @@ def test_forest_learns_a_separable_toy(toy):
         assert acc > 0.97, (b, acc)
 
 
-def test_stored_trees_walk_like_sklearn(toy):
+@pytest.mark.parametrize("kind", ["extra", "random"])
+def test_stored_trees_walk_like_sklearn(toy, kind):
+    # "random" thresholds are midpoints of training values, so its training pixels sit right
+    # at floor(threshold): the int16 thresholds and "<=" must send them left as sklearn does
     train, test, forest = toy
-    X = feature_matrix(test, forest.offsets)
-    leaves, _, _ = forest._walk(test)
-    for t, est in enumerate(forest.estimator.estimators_):
-        assert (leaves[t] == est.apply(X)).all(), t
-    # the quantised leaves vote as scikit-learn's float ones here
-    assert (forest.predict(test) == forest.estimator.predict(X)).mean() > 0.99
+    if kind == "random":
+        forest = train_forest(train, trees=3, max_depth=10, kind=kind, bootstrap=True, **TOY)
+    for ps in (train, test):
+        X = feature_matrix(ps, forest.offsets)
+        leaves, _, _ = forest._walk(ps)
+        for t, est in enumerate(forest.estimator.estimators_):
+            assert (leaves[t] == est.apply(X)).all(), t
+        # the quantised leaves vote as scikit-learn's float ones here
+        assert (forest.predict(ps) == forest.estimator.predict(X)).mean() > 0.99
     assert forest.describe()["pixels"] == len(train)
+    assert forest.describe()["kind"] == kind
 
 
 def test_ops_per_pixel_counts_the_paths(toy):

@@ -26,10 +26,18 @@ SIMS = ["verilator", pytest.param("icarus", marks=pytest.mark.skipif(
     not have_icarus(), reason="Icarus Verilog (iverilog) is not installed"))]
 
 
-def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT, bench_env=None):
-    """Build ``top``'s Verilog for ``params`` (and ``dp``) with ``sim`` (cached per
-    configuration) and run the cocotb module ``bench`` from tests/ against it."""
-    verilog = verilog_of(top, params, dp)
+def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT, bench_env=None,
+               model=None):
+    """Build ``top``'s Verilog for ``params`` (and ``dp``; ``model``: a tree model file, its
+    bins scaled for the nominal focal lengths) with ``sim`` (cached per configuration) and run
+    the cocotb module ``bench`` from tests/ against it."""
+    tables = None
+    if model is not None:
+        from golden.features import nominal_focal
+        from golden.tree import Model
+        tables = Model.load(model).tables(*nominal_focal(params), params)
+        bench_env = {**(bench_env or {}), "PARTS_MODEL": str(model)}
+    verilog = verilog_of(top, params, dp, tables)
     if sim == "icarus":
         verilog = for_icarus(verilog)
     build_dir = BUILD / "cocotb" / f"{sim}-{top}-{config_hash(verilog)}"
@@ -95,3 +103,15 @@ def test_detect_full_size_clips_runner(tmp_path):
     dp = clip_detect_params(clips[0], DETECT_DEFAULT)
     run_cocotb("verilator", "detect", "cocotb_detect", DEFAULT, dp=dp,
                testcase="clips_match_golden", bench_env={"DETECT_FRAMES": str(path)})
+
+
+@pytest.mark.parametrize("sim", SIMS)
+def test_parts_runner(sim, tmp_path):
+    """The body-part top with a random three-layer tree (both layer kinds)."""
+    import numpy as np
+    from test_parts_golden import random_model
+    model = random_model(3, np.random.default_rng(11)).save(tmp_path / "model.json")
+    dp = DETECT_DEFAULT.replace(min_area_cm2=0, max_area_cm2=0, thr=8, flat=8, max_segments=256,
+                                floor=tuple([NO_FLOOR] * 9 + [2000] * 3))
+    run_cocotb(sim, "parts", "cocotb_parts", DEFAULT.replace(width=24, height=12), dp=dp,
+               model=model)
