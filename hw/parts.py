@@ -27,7 +27,7 @@ Dataflow of :class:`PartsTop`::
    started when its result has room.
 """
 
-from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed
+from amaranth.hdl import Cat, Const, Module, Mux, Shape, Signal, signed
 from amaranth.lib import data, stream, wiring
 from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
@@ -186,7 +186,7 @@ class Parts(wiring.Component):
         SB = sat_bits(p)
         gl = _geom_layout()
         # comparisons: box sums (< 2**SB), n(x) * A and thresholds x area (< 2**(8 + area bits))
-        wide = signed(max(SB, 8 + gl["area"].shape.width) + 2)
+        wide = signed(max(SB, 8 + Shape.cast(gl["area"].shape).width) + 2)
 
         # ---- memories
         m.submodules.sat = sat = SatStore(SB, P)
