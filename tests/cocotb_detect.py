@@ -11,14 +11,14 @@ import os
 
 import cocotb
 import numpy as np
-from cocotb_pcnn import Driver, Monitor, reset
+from cocotb_pcnn import reset, stream
 from scenes import bad_framing_beats, mover_frames, random_frames
 
 from golden.params import DEFAULT, DETECT_DEFAULT
 from golden.select import detect_stream
 from hw.layouts import detect_out_layout, detect_summary_layout
 from hw.vsim import unpack, words_of
-from sim.host import frame_mismatches, split_results
+from sim.host import beats_of, frame_mismatches, split_results
 
 PARAMS = DEFAULT.replace(width=int(os.environ.get("PCNN_WIDTH", DEFAULT.width)),
                          height=int(os.environ.get("PCNN_HEIGHT", DEFAULT.height)))
@@ -41,10 +41,7 @@ def check(pixels, summaries, want):
 
 async def _run(dut, d, f, l, gap, stall, seed):
     want = detect_stream(d, f, l, PARAMS, DP)
-    mon = Monitor(dut, stall, seed + 1)
-    task = cocotb.start_soon(mon.run(len(want[0])))
-    await Driver(dut, gap, seed).send(d, f, l)
-    await task
+    mon = await stream(dut, d, f, l, len(want[0]), gap, stall, seed)
     check(mon.pixels, mon.summaries, want)
     return want
 
@@ -58,12 +55,7 @@ async def frames_match_golden(dut, in_gap, out_stall):
     seed = int(in_gap * 10) * 7 + int(out_stall * 10)
     frames = mover_frames(p.height, p.width, 6, seed, still_from=3)
     frames += random_frames(np.random.default_rng(seed), 2, p.height, p.width)
-    d = np.concatenate([x.ravel() for x in frames])
-    first = np.zeros(d.size, dtype=bool)
-    last = np.zeros(d.size, dtype=bool)
-    first[::p.pixels] = True
-    last[p.pixels - 1::p.pixels] = True
-    want = await _run(dut, d, first, last, in_gap, out_stall, seed)
+    want = await _run(dut, *beats_of(frames), in_gap, out_stall, seed)
     assert any(s.person_pixels for s in want[2]), "the scene must have a person to find"
 
 
@@ -87,11 +79,5 @@ async def clips_match_golden(dut):
     assert FRAMES, "DETECT_FRAMES is not set"
     await reset(dut)
     depth = np.load(FRAMES)["depth"]
-    p = PARAMS
-    d = depth.reshape(-1)
-    first = np.zeros(d.size, dtype=bool)
-    last = np.zeros(d.size, dtype=bool)
-    first[::p.pixels] = True
-    last[p.pixels - 1::p.pixels] = True
-    want = await _run(dut, d, first, last, 0.1, 0.2, 5)
+    want = await _run(dut, *beats_of(depth), 0.1, 0.2, 5)
     assert sum(s.person_pixels > 0 for s in want[2]) >= len(want[2]) // 2

@@ -13,7 +13,7 @@ import os
 
 import cocotb
 import numpy as np
-from cocotb_pcnn import Driver, Monitor, reset
+from cocotb_pcnn import reset, stream
 from scenes import mover_frames, random_frames
 
 from golden.features import nominal_focal
@@ -22,7 +22,7 @@ from golden.select import detect_stream, gate
 from golden.tree import Model, classify
 from hw.layouts import parts_out_layout, parts_top_summary_layout
 from hw.vsim import unpack, words_of
-from sim.host import frame_mismatches, split_results
+from sim.host import beats_of, frame_mismatches, split_results
 
 PARAMS = DEFAULT.replace(width=int(os.environ.get("PCNN_WIDTH", DEFAULT.width)),
                          height=int(os.environ.get("PCNN_HEIGHT", DEFAULT.height)))
@@ -55,13 +55,6 @@ async def frames_match_golden(dut, in_gap, out_stall):
     seed = int(in_gap * 10) * 7 + int(out_stall * 10)
     frames = mover_frames(p.height, p.width, 5, seed, still_from=3)
     frames += random_frames(np.random.default_rng(seed), 1, p.height, p.width)
-    d = np.concatenate([x.ravel() for x in frames])
-    first = np.zeros(d.size, dtype=bool)
-    last = np.zeros(d.size, dtype=bool)
-    first[::p.pixels] = True
-    last[p.pixels - 1::p.pixels] = True
-    mon = Monitor(dut, out_stall, seed + 1)
-    task = cocotb.start_soon(mon.run(len(frames)))
-    await Driver(dut, in_gap, seed).send(d, first, last)
-    await task
+    d, first, last = beats_of(frames)
+    mon = await stream(dut, d, first, last, len(frames), in_gap, out_stall, seed)
     assert check(mon.pixels, mon.summaries, d, first, last) > 50, "the person must be labelled"

@@ -18,6 +18,7 @@ from golden import pcnn
 from golden.params import DEFAULT
 from hw.layouts import depth_in_layout, pcnn_out_layout, pcnn_summary_layout
 from hw.vsim import pack, unpack, words_of
+from sim.host import beats_of
 
 PARAMS = DEFAULT.replace(width=int(os.environ.get("PCNN_WIDTH", DEFAULT.width)),
                          height=int(os.environ.get("PCNN_HEIGHT", DEFAULT.height)))
@@ -79,6 +80,16 @@ class Monitor:
             await RisingEdge(dut.clk)
 
 
+async def stream(dut, depth, first, last, frames, in_gap, out_stall, seed):
+    """Drive the beats (seeded gaps) while a monitor collects ``frames`` results (seeded
+    backpressure); returns the monitor (``pixels``, ``summaries``)."""
+    mon = Monitor(dut, out_stall, seed + 1)
+    task = cocotb.start_soon(mon.run(frames))
+    await Driver(dut, in_gap, seed).send(depth, first, last)
+    await task
+    return mon
+
+
 def check(pixels, summaries, frames, flags=None):
     """Checker: every output against the model."""
     p = PARAMS
@@ -127,15 +138,7 @@ async def frames_match_golden(dut, in_gap, out_stall):
     await reset(dut)
     seed = int(in_gap * 10) * 7 + int(out_stall * 10)
     frames = _frames(seed)
-    d = np.concatenate([f.ravel() for f in frames])
-    first = np.zeros(d.size, dtype=bool)
-    last = np.zeros(d.size, dtype=bool)
-    first[::PARAMS.pixels] = True
-    last[PARAMS.pixels - 1::PARAMS.pixels] = True
-    mon = Monitor(dut, out_stall, seed + 1)
-    task = cocotb.start_soon(mon.run(len(frames)))
-    await Driver(dut, in_gap, seed).send(d, first, last)
-    await task
+    mon = await stream(dut, *beats_of(frames), len(frames), in_gap, out_stall, seed)
     check(mon.pixels, mon.summaries, frames)
 
 
@@ -148,9 +151,6 @@ async def bad_framing_is_flagged_and_recovered(dut):
     good = random_frames(rng, 4, p.height, p.width)
     d, f, l = bad_framing_beats(good, p.pixels)
     want = pcnn.split_stream(d, f, l, p)
-    mon = Monitor(dut, 0.3, 2)
-    task = cocotb.start_soon(mon.run(len(want)))
-    await Driver(dut, 0.2, 3).send(d, f, l)
-    await task
+    mon = await stream(dut, d, f, l, len(want), 0.2, 0.3, 1)
     check(mon.pixels, mon.summaries, [w.depth for w in want],
           flags=[(w.short, w.long, w.dropped) for w in want])
