@@ -124,6 +124,8 @@ def cmd_sim(args):
             raise UsageError(f"{args.simulator} writes VCD: give --waves FILE.vcd")
     if not 0 <= args.in_gap < 1 or not 0 <= args.out_stall < 1:
         raise UsageError("--in-gap and --out-stall are probabilities in [0, 1)")
+    # the model before the frames: a bad --model fails before the demo clip is rendered
+    model = _load_model(args.model) if top == "parts" else None
     frames, source, clip = _load_frames(args, params)
     print(f"frames: {len(frames)} from {source}")
     dp = DETECT_DEFAULT
@@ -134,7 +136,6 @@ def cmd_sim(args):
                                 "off (no camera mounting recorded)"))
     tables = None
     if top == "parts":
-        model = _load_model(args.model)
         fx, fy = _focal(clip, params)
         tables = model.tables(fx, fy, params)
         print(f"body-part tree: {args.model or 'the shipped model'} ({model.n_layers} layers), "
