@@ -257,11 +257,12 @@ def steps_per_pixel(n_layers):
 def parts_cycles(res: PartsResult, n_layers, params: PcnnParams = DEFAULT):
     """Busy cycles of the hardware's part stage for one frame (``p_cycles - p_stalls``): one
     per pixel while building the table, :data:`FRAME_CYCLES`, one per pixel of the ROI's
-    bounding box scanned, per ROI pixel one to start it and :func:`steps_per_pixel`, and what
-    is left of the last pixel's :data:`PIPE_CYCLES` when the scan ends (at least the one cycle
-    that finds the scan done while the pipeline is empty)."""
+    bounding box scanned, per ROI pixel two more (the ROI map is read two cycles ahead of the
+    decision: one to start the pixel, one to refill the read dropped by the start) and
+    :func:`steps_per_pixel`, and what is left of the last pixel's :data:`PIPE_CYCLES` when the
+    scan ends (at least the two cycles that empty the ROI map's read pipeline)."""
     c = params.pixels + FRAME_CYCLES
     if res.roi_pixels:
-        c += (res.bbox_pixels + res.roi_pixels * (steps_per_pixel(n_layers) + 1)
-              + max(1, PIPE_CYCLES - res.tail_pixels))
+        c += (res.bbox_pixels + res.roi_pixels * (steps_per_pixel(n_layers) + 2)
+              + max(2, PIPE_CYCLES - res.tail_pixels))
     return c

@@ -268,14 +268,19 @@ class Parts(wiring.Component):
         gbase = Signal(range(SCALES * NB))
         tbase = Signal(range(SCALES * L))
         sx, sy, sa = Signal(range(W)), Signal(range(H + 1)), Signal(range(P + W + 1))
+        # the ROI map is read two cycles ahead of the decision: R1 = the read in flight, R2 = its
+        # bit registered (the block RAM's slow clock-to-output meets no logic)
         rx, ry, ra = Signal(range(W)), Signal(range(H)), Signal(range(P))
         rv = Signal()
+        qx, qy, qa = Signal(range(W)), Signal(range(H)), Signal(range(P))
+        qv = Signal()
+        qbit = Signal()
         px, py = Signal(range(W)), Signal(range(H))
         j = Signal(range(self.steps))
         inflight = Signal(range(FIFO_DEPTH + 1))
         can_start = (fifo.level + inflight) < FIFO_DEPTH
         scan_done = sy > ymax
-        seen = rv & roi_rd.data
+        seen = qv & qbit
         start = Signal()
         done_px = Signal()            # a pixel's result goes into the FIFO this cycle
         m.d.comb += start.eq((state == SCAN) & seen & can_start)
@@ -289,7 +294,8 @@ class Parts(wiring.Component):
             return [sx.eq(Mux(at_end, xmin, x + 1)), sy.eq(Mux(at_end, y + 1, y)),
                     sa.eq(Mux(at_end, a + W - (xmax - xmin), a + 1))]
 
-        # the ROI map: the scan's next address, or the pixel just seen again while it waits
+        # the ROI map: the scan's next address, or R1's again while a ROI pixel waits (its data
+        # must still be there when the scan moves on)
         m.d.comb += roi_rd.addr.eq(Mux(seen, ra, sa))
         issue = Signal()
         m.d.comb += issue.eq(state == STEP)
@@ -401,7 +407,7 @@ class Parts(wiring.Component):
         # and the pipeline done, with results still waiting to be taken
         m.d.comb += stalled.eq(((state == BUILD) & ~self.i.valid)
                                | ((state == SCAN) & seen & ~can_start)
-                               | ((state == SCAN) & scan_done & ~rv & (inflight == 0)
+                               | ((state == SCAN) & scan_done & ~rv & ~qv & (inflight == 0)
                                   & (fifo.level != 0)))
         pipe_busy = Cat(*[st[0] for st in pipe]).any()
         with m.Switch(state):
@@ -426,18 +432,22 @@ class Parts(wiring.Component):
                 k = Mux(count == 0, 0, quo >> 2)
                 m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
                              sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
-                             sa.eq(ymin * W + xmin), rv.eq(0), state.eq(SCAN)]
+                             sa.eq(ymin * W + xmin), rv.eq(0), qv.eq(0), state.eq(SCAN)]
             with m.Case(SCAN):
                 with m.If(start):
-                    m.d.sync += [px.eq(rx), py.eq(ry), j.eq(0), rv.eq(0), state.eq(STEP)]
-                    m.d.sync += advance(rx, ry, ra)
+                    # the read in flight (R1) is dropped: the scan resumes after this pixel
+                    m.d.sync += [px.eq(qx), py.eq(qy), j.eq(0), rv.eq(0), qv.eq(0),
+                                 state.eq(STEP)]
+                    m.d.sync += advance(qx, qy, qa)
                 with m.Elif(~seen):
+                    m.d.sync += [qx.eq(rx), qy.eq(ry), qa.eq(ra), qv.eq(rv),
+                                 qbit.eq(roi_rd.data)]
                     with m.If(~scan_done):
                         m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
                         m.d.sync += advance(sx, sy, sa)
                     with m.Else():
                         m.d.sync += rv.eq(0)
-                        with m.If(~rv & (inflight == 0) & (fifo.level == 0) & ~start):
+                        with m.If(~rv & ~qv & (inflight == 0) & (fifo.level == 0) & ~start):
                             m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
                             m.d.sync += [sum_data.bucket.eq(bucket),
                                          sum_data.roi_pixels.eq(count),
