@@ -242,10 +242,10 @@ def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT, bucket=N
 #: pipeline and 1 to leave it, 8 divider steps, 1 to load the scale's ROM bases, 1 to find the
 #: scan done.
 FRAME_CYCLES = 15
-#: A frame with a ROI: the last pixel's results need 10 more cycles (geometry ROM, corners,
+#: A frame with a ROI: the last pixel's results need 11 more cycles (geometry ROM, corners,
 #: table reads, box sum, compare, leaf ROM) to reach the output FIFO, overlapped with the scan
 #: of the bounding box's pixels after it.
-PIPE_CYCLES = 10
+PIPE_CYCLES = 11
 
 
 def steps_per_pixel(n_layers):

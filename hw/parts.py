@@ -306,7 +306,11 @@ class Parts(wiring.Component):
                   half=Signal())
         m.d.sync += [i1["v"].eq(issue), i1["x"].eq(px), i1["y"].eq(py), i1["box"].eq(box),
                      i1["half"].eq(half)]
-        g = gl(g_rd.data)
+        # the geometry registered (I1 -> I1r) before the corner arithmetic
+        g = Signal(gl)
+        i1r = {n: Signal.like(v, name=f"i1r_{n}") for n, v in i1.items()}
+        m.d.sync += [g.eq(g_rd.data)] + [i1r[n].eq(i1[n]) for n in i1]
+        i1 = i1r
         col = Mux(i1["half"], g.x0, g.x1)
 
         def clamp(v, top):
@@ -353,16 +357,17 @@ class Parts(wiring.Component):
         m.d.sync += [s7["v"].eq(d["v"] & d["half"]), s7["box"].eq(d["box"]),
                      s7["area"].eq(d["area"]), s7["n"].eq(hold - diff)]
         # box result: the pixel's nearness (box 0), or a bin's sum with its layer's thresholds
-        lay7 = Signal(range(L))
-        m.d.comb += lay7.eq((s7["box"] - 1) >> 1)
-        m.d.comb += t_rd.addr.eq(tbase + lay7)
+        # the layer's thresholds: read with the box's last corner data (D), registered at S7
+        lay_d = Signal(range(L))
+        m.d.comb += [lay_d.eq((d["box"] - 1) >> 1), t_rd.addr.eq(tbase + lay_d)]
+        ta = Signal(thr_l)
+        m.d.sync += ta.eq(t_rd.data)
         nx = Signal(8)
         s8 = dict(v=Signal(), box=Signal(range(NB)), n=Signal(signed(SB + 2)), prod=Signal(wide))
         with m.If(s7["v"] & (s7["box"] == 0)):
             m.d.sync += nx.eq(s7["n"][:8])
         m.d.sync += [s8["v"].eq(s7["v"]), s8["box"].eq(s7["box"]), s8["n"].eq(s7["n"]),
                      s8["prod"].eq(nx * s7["area"])]
-        ta = thr_l(t_rd.data)
         lay8 = Signal(range(L))
         m.d.comb += lay8.eq((s8["box"] - 1) >> 1)
         second = ~s8["box"][0]           # boxes 2, 4, ..: a layer's second bin
