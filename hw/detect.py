@@ -387,12 +387,11 @@ class Select(wiring.Component):
         cell = data.StructLayout({"cid": ib, "t": p.t_bits, "s": 8})
         lo_tab, hi_tab = area_bounds(p, dp)
 
-        m.submodules.ebuf = ebuf = Memory(shape=2, depth=2 * P, init=[])
-        e_wr = ebuf.write_port()
-        e_rd = ebuf.read_port()
-        m.submodules.mask = mask = Memory(shape=1, depth=P, init=[])
-        pm_wr = mask.write_port()
-        pm_rd = mask.read_port()
+        # E map and person mask: banked with registered bank outputs (a plain memory's block-RAM
+        # output through the bank multiplexer was the detection top's slowest path), banks as
+        # deep as one block RAM holds at these widths
+        m.submodules.ebuf = ebuf = BankedStore(2, 2 * P, bank_depth=8192)
+        m.submodules.mask = mask = BankedStore(1, P, bank_depth=16384)
         m.submodules.cells = cells = BankedStore(cell, P)
         m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
         t_wr = table.write_port()
@@ -401,8 +400,8 @@ class Select(wiring.Component):
         r_wr = roots.write_port()
         r_rd = roots.read_port()
 
-        m.d.comb += [e_wr.addr.eq(self.e_addr), e_wr.data.eq(Cat(self.e_near, self.e_gone)),
-                     e_wr.en.eq(self.e_en)]
+        m.d.comb += [ebuf.w_addr.eq(self.e_addr), ebuf.w_data.eq(Cat(self.e_near, self.e_gone)),
+                     ebuf.w_en.eq(self.e_en), ebuf.en.eq(1), mask.en.eq(1)]
 
         COLLECT, WAITSUM, EMIT, SUM = range(4)
         state = Signal(range(4))
@@ -441,13 +440,14 @@ class Select(wiring.Component):
             m.d.sync += [cur[n].eq(prev[n]) for n in cur]
             stage.append(cur)
             prev = cur
-        s2, s3 = stage[2], stage[3]
+        s3 = stage[3]
         collecting = state == COLLECT
 
         # The number of a segment is in the cell of its first pixel (the pixel whose index is the
-        # canonical id): read it at S0; the E map and mask at S2; all with data at S3.
+        # canonical id): read it at S0; the E map and mask too; all with data at S3.
         # (Stage k's signals are named s{k}: s0 .. s3.)
-        m.d.comb += [e_rd.addr.eq(Mux(parity, P, 0) + s2["i"]), e_rd.en.eq(1)]
+        m.d.comb += [ebuf.r_addr.eq(Mux(parity, P, 0) + stage[0]["i"]),
+                     mask.r_addr.eq(stage[0]["i"])]
         root3 = s3["seg"] == s3["i"]
         none3 = s3["seg"] == p.no_segment
         # Roots numbered in the last four cycles: their cell writes are not visible to the reads
@@ -487,9 +487,9 @@ class Select(wiring.Component):
         gone4 = Signal()
         pm4 = Signal()
         last4 = Signal()
-        en3 = e_rd.data
+        en3 = ebuf.r_data
         m.d.sync += [v4.eq(s3["v"]), upd4.eq(upd3), root4.eq(root3), cid4.eq(cid3),
-                     near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(pm_rd.data & have_prev),
+                     near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(mask.r_data & have_prev),
                      last4.eq(s3["v"] & s3["last"])]
         old = entry(t_rd.data)
         new = Signal(entry)
@@ -577,8 +577,7 @@ class Select(wiring.Component):
         with m.If(eadv & e5_v & person5 & final):
             m.d.sync += person_n.eq(person_n + 1)
         m.d.comb += [
-            pm_wr.addr.eq(e5_i), pm_wr.data.eq(person5), pm_wr.en.eq(eadv & e5_v),
-            pm_rd.addr.eq(s2["i"]), pm_rd.en.eq(1),
+            mask.w_addr.eq(e5_i), mask.w_data.eq(person5), mask.w_en.eq(eadv & e5_v),
             self.o.payload.eq(out),
             cells.en.eq(Mux(emitting, eadv, 1)),
             cells.r_addr.eq(Mux(emitting, Mux(ei < P, ei, 0), s0_addr)),
