@@ -11,7 +11,7 @@ from golden.params import PcnnParams
 __all__ = ["depth_in_layout", "pcnn_word_layout", "pcnn_out_layout", "pcnn_summary_layout",
            "ramp_layout", "field_offsets", "detect_out_layout", "diff_count_layout",
            "detect_summary_layout", "parts_out_layout", "part_label_layout",
-           "parts_summary_layout", "parts_top_summary_layout"]
+           "parts_summary_layout", "parts_top_summary_layout", "keypoint_summary_layout"]
 
 
 #: One depth pixel of the input stream, raster order; ``first`` on pixel 0, ``last`` on the final.
@@ -127,8 +127,24 @@ parts_summary_layout = data.StructLayout({
 })
 
 
-def parts_top_summary_layout(dp):
-    """Per-frame summary of the body-part top: the detection summary, then the part stage's."""
+def parts_top_summary_layout(dp, params: PcnnParams | None = None):
+    """Per-frame summary of the body-part top: the detection summary, the part stage's, then
+    the key-point sums."""
     fields = {name: f.shape for name, f in detect_summary_layout(dp)}
     fields.update({name: f.shape for name, f in parts_summary_layout})
+    if params is not None:
+        fields.update({name: f.shape for name, f in keypoint_summary_layout(params)})
+    return data.StructLayout(fields)
+
+
+def keypoint_summary_layout(params: PcnnParams):
+    """Per-frame key-point sums (``golden.keypoints``), per part in DESIGN.md 2 order: ``kw_*``
+    sum of weights, ``ku_*`` / ``kv_*`` weighted column / row sums, ``ks_*`` weighted
+    stimulus sum."""
+    from golden.keypoints import sum_bits
+    from golden.tree import PART_NAMES
+    wb, mb = sum_bits(params)
+    fields = {}
+    for prefix, bits in (("kw", wb), ("ku", mb), ("kv", mb), ("ks", mb)):
+        fields.update({f"{prefix}_{name}": bits for name in PART_NAMES})
     return data.StructLayout(fields)

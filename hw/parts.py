@@ -37,10 +37,12 @@ from golden.features import OFFSET_MAX, SCALES
 from golden.params import DEFAULT, DETECT_DEFAULT
 from golden.tree import Tables, steps_per_pixel
 
+from .keypoints import KeyPointSums
 from .layouts import (
     depth_in_layout,
     detect_out_layout,
     detect_summary_layout,
+    keypoint_summary_layout,
     part_label_layout,
     parts_out_layout,
     parts_summary_layout,
@@ -516,7 +518,8 @@ class PartsTop(wiring.Component):
     -------
     i : In(stream.Signature(depth_in_layout))
     o : Out(stream.Signature(parts_out_layout(params)))
-    summary : Out(stream.Signature(parts_top_summary_layout(dp)))
+    summary : Out(stream.Signature(parts_top_summary_layout(dp, params)))
+        The detection and part-stage summaries and the key-point sums (``hw/keypoints.py``).
     """
 
     def __init__(self, tables, params=DEFAULT, dp=DETECT_DEFAULT):
@@ -527,7 +530,7 @@ class PartsTop(wiring.Component):
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(parts_out_layout(params))),
-            "summary": Out(stream.Signature(parts_top_summary_layout(dp))),
+            "summary": Out(stream.Signature(parts_top_summary_layout(dp, params))),
         })
 
     def elaborate(self, platform):
@@ -537,19 +540,24 @@ class PartsTop(wiring.Component):
         m.submodules.detect = det = Detector(p, dp, passes=2)
         m.submodules.parts = parts = Parts(self._tables, p)
         m.submodules.merge = merge = Merge(p)
+        m.submodules.keys = keys = KeyPointSums(p)
         wiring.connect(m, wiring.flipped(self.i), det.i)
         wiring.connect(m, det.tap, parts.i)
         wiring.connect(m, det.o, merge.i)
         wiring.connect(m, parts.o, merge.labels)
-        wiring.connect(m, merge.o, wiring.flipped(self.o))
-        # one summary per frame: both halves, when both are there
-        both = det.summary.valid & parts.summary.valid
+        wiring.connect(m, merge.o, keys.i)
+        wiring.connect(m, keys.o, wiring.flipped(self.o))
+        # one summary per frame: all three parts, when all are there
+        all3 = det.summary.valid & parts.summary.valid & keys.summary.valid
         ds = detect_summary_layout(dp)(det.summary.payload)
         ps = parts_summary_layout(parts.summary.payload)
-        out = parts_top_summary_layout(dp)(self.summary.payload)
-        m.d.comb += [self.summary.valid.eq(both),
-                     det.summary.ready.eq(self.summary.ready & both),
-                     parts.summary.ready.eq(self.summary.ready & both)]
+        ks = keypoint_summary_layout(p)(keys.summary.payload)
+        out = parts_top_summary_layout(dp, p)(self.summary.payload)
+        m.d.comb += [self.summary.valid.eq(all3),
+                     det.summary.ready.eq(self.summary.ready & all3),
+                     parts.summary.ready.eq(self.summary.ready & all3),
+                     keys.summary.ready.eq(self.summary.ready & all3)]
         m.d.comb += [out[name].eq(ds[name]) for name, _ in detect_summary_layout(dp)]
         m.d.comb += [out[name].eq(ps[name]) for name, _ in parts_summary_layout]
+        m.d.comb += [out[name].eq(ks[name]) for name, _ in keypoint_summary_layout(p)]
         return m

@@ -46,7 +46,7 @@ class _Detect(Top):
 
 class _Parts(Top):
     def layouts(self, params, dp):
-        return parts_out_layout(params), parts_top_summary_layout(dp)
+        return parts_out_layout(params), parts_top_summary_layout(dp, params)
 
 
 def _pcnn(params, dp, tables):

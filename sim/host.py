@@ -72,6 +72,7 @@ def split_results(out, sums, params):
 
 #: field of :func:`frame_mismatches` -> the stage it belongs to
 _FIELD_STAGE = {"part": "parts", "weight": "parts", "scale": "parts", "p_cycles": "parts",
+                "keypoints": "parts",
                 "t": "pcnn", "seg": "pcnn", "s": "pcnn", "sweeps": "pcnn", "converged": "pcnn",
                 "cycles": "pcnn", "framing": "pcnn"}
 
@@ -117,6 +118,14 @@ def frame_mismatches(h, frame, ref, sel, params, parts=None, n_layers=None):
             "p_cycles": int(h["p_cycles"] - h["p_stalls"]
                             != parts_cycles(parts, n_layers, params)),
         })
+        if "kw_head" in h:
+            from golden.keypoints import part_sums
+            from golden.tree import PART_NAMES
+            ks = part_sums(parts.part, parts.weight, ref.s)
+            mm["keypoints"] = sum(
+                int(h[f"{prefix}_{name}"] != getattr(ks, attr)[j])
+                for j, name in enumerate(PART_NAMES)
+                for prefix, attr in (("kw", "w"), ("ku", "wu"), ("kv", "wv"), ("ks", "ws")))
     return mm
 
 

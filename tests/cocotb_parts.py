@@ -33,7 +33,7 @@ TABLES = Model.load(os.environ.get("PARTS_MODEL")).tables(*nominal_focal(PARAMS)
 def check(pixels, summaries, d, f, l):
     p, dp = PARAMS, DP
     out = unpack(parts_out_layout(p), np.array(pixels, dtype=np.uint64))
-    lay = parts_top_summary_layout(dp)
+    lay = parts_top_summary_layout(dp, p)
     hw = split_results(out, unpack(lay, words_of(lay, summaries)), p)
     frames, refs, sels = detect_stream(d, f, l, p, dp)
     assert len(hw) == len(frames), "frame count"
