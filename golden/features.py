@@ -34,7 +34,7 @@ from .params import DEFAULT, PcnnParams
 
 __all__ = ["Bin", "Layer", "SCALES", "Z_MIN_MM", "OFFSET_MAX", "nearness", "sat", "scale_bucket",
            "bucket_depth_mm", "bin_geometry", "box_sums", "layer_index", "CANDIDATES",
-           "candidate_bins", "NOMINAL_FOV_DEG", "nominal_focal"]
+           "NOMINAL_FOV_DEG", "nominal_focal"]
 
 #: Scale buckets: ``k = min(mean nearness >> 2, SCALES - 1)``.
 SCALES = 64
@@ -175,10 +175,10 @@ def box_sums(I, ys, xs, geom):
 def layer_index(kind, thresholds, n_x, sums, areas):
     """The 2-bit node index of each pixel for one layer of ``kind`` with ``thresholds``:
     ``n_x`` the pixels' own nearness, ``sums = (N1, N2)`` their bin sums, ``areas = (A1, A2)``
-    the bins' areas at this scale."""
+    the bins' areas (one per layer at a frame's scale, or one per pixel across frames)."""
     n_x = np.asarray(n_x, dtype=np.int64)
     n1, n2 = (np.asarray(s, dtype=np.int64) for s in sums)
-    a1, a2 = int(areas[0]), int(areas[1])
+    a1, a2 = (np.asarray(a, dtype=np.int64) for a in areas)
     if kind == "sil":
         t1, t2 = thresholds
         b1 = n1 < (n_x - t1) * a1
@@ -209,10 +209,6 @@ def _candidates():
 #: The candidate set training chooses from: boxes displaced in 8 directions at 5 distances,
 #: quadrant pies at 2 radii and centred squares of 3 sizes.
 CANDIDATES = _candidates()
-
-
-def candidate_bins():
-    return CANDIDATES
 
 
 #: The SR4000's nominal field of view, degrees (DESIGN.md 2).

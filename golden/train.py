@@ -21,7 +21,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .features import CANDIDATES, Layer, bin_geometry, box_sums, nearness, sat, scale_bucket
+from .features import (
+    CANDIDATES,
+    Layer,
+    bin_geometry,
+    box_sums,
+    layer_index,
+    nearness,
+    sat,
+    scale_bucket,
+)
 from .params import DEFAULT, PcnnParams
 from .tree import MAX_LAYERS, N_PARTS, WEIGHT_BITS, Model
 
@@ -116,11 +125,6 @@ def _sil_bit(n_x, N, A, t):
     return (N < (n_x - t) * A).astype(np.int64)
 
 
-def _depth_level(N1, N2, A, ts):
-    d = N1 - N2
-    return sum((d > t * A).astype(np.int64) for t in ts)
-
-
 def _depth_thresholds(N1, N2, A):
     """Threshold triples to try for a depth pair: quartiles of the mean difference, and two
     symmetric sets."""
@@ -184,10 +188,7 @@ def train(ps: PixelSet, layers=MAX_LAYERS, params: PcnnParams = DEFAULT, bins=CA
 
         def index_of(layer):
             j1, j2 = (index[b] for b in layer.bins)
-            if layer.kind == "sil":
-                t1, t2 = layer.thresholds
-                return (_sil_bit(n_x, N[j1], A[j1], t1) << 1) | _sil_bit(n_x, N[j2], A[j2], t2)
-            return _depth_level(N[j1], N[j2], A[j1], layer.thresholds)
+            return layer_index(layer.kind, layer.thresholds, n_x, (N[j1], N[j2]), (A[j1], A[j2]))
 
         # Entropy left per node for every candidate: the shared choice minimises the sum,
         # the per-node choice (option) each node's own.

@@ -66,14 +66,10 @@ def part_frames(clips, roi="truth", params=None, dp=None, progress=False):
 def train_model(frames, layers=MAX_LAYERS, seed=0, per_frame=TRAIN_PER_FRAME, log=None,
                 progress=None):
     ps = pixel_set(frames, per_frame=per_frame, seed=seed)
-    model = train_model_on(ps, layers, log=log, progress=progress)
+    from golden.train import train
+    model = train(ps, layers=layers, log=log, progress=progress)
     model.training.update({"seed": seed, "per_frame": per_frame})
     return model
-
-
-def train_model_on(ps, layers, log=None, progress=None):
-    from golden.train import train
-    return train(ps, layers=layers, log=log, progress=progress)
 
 
 def _score(truth_parts, pred, conf):
@@ -148,6 +144,7 @@ def parts_eval(train_frames, test_frames, model: Model, baseline=False, seed=0, 
 def layer_sweep(train_frames, test_frames, model: Model, seed=0, per_frame=TRAIN_PER_FRAME):
     """Fig. 7: for L = 1 .. the model's layers, the tree of its first L layers (leaves
     re-counted on the training pixels) scored on the test frames."""
+    from golden.features import layer_index
     from golden.train import bin_responses, leaves
     ps = pixel_set(train_frames, per_frame=per_frame, seed=seed)
     bins = model.bins()
@@ -157,14 +154,8 @@ def layer_sweep(train_frames, test_frames, model: Model, seed=0, per_frame=TRAIN
     for L in range(1, model.n_layers + 1):
         layer = model.layers[L - 1]
         j1, j2 = 2 * (L - 1), 2 * (L - 1) + 1
-        if layer.kind == "sil":
-            t1, t2 = layer.thresholds
-            h = ((N[j1] < (n_x - t1) * A[j1]).astype(np.int64) << 1) | (N[j2] < (n_x - t2)
-                                                                         * A[j2])
-        else:
-            d = N[j1] - N[j2]
-            h = sum((d > t * A[j1]).astype(np.int64) for t in layer.thresholds)
-        node = node * 4 + h
+        node = node * 4 + layer_index(layer.kind, layer.thresholds, n_x, (N[j1], N[j2]),
+                                      (A[j1], A[j2]))
         parts, weights, _ = leaves(node, ps.label.astype(np.int64), L)
         sub = Model(model.layers[:L], parts, weights)
         r = parts_eval(None, test_frames, sub, log=None)
