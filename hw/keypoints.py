@@ -4,7 +4,7 @@ top's result stream passes through (no stall: one pixel per cycle), latched into
 each frame's last pixel.
 """
 
-from amaranth.hdl import Array, Module, Mux, Signal
+from amaranth.hdl import Module, Mux, Signal
 from amaranth.lib import stream, wiring
 from amaranth.lib.wiring import In, Out
 
@@ -20,9 +20,11 @@ __all__ = ["KeyPointSums"]
 class KeyPointSums(wiring.Component):
     """Pass-through of the body-part result stream that accumulates the key-point sums.
 
-    Stage 1 registers the pixel's part and the three products (8 x 8 bits); stage 2 adds them
-    to the part's accumulators. At a frame's ``last`` pixel the sums go to ``summary``; the next
-    frame's pixels wait until it has been taken.
+    Stage 1 registers the products (8 x 8 bits) and the part as one-hot; stage 2 adds them to
+    the part's accumulators, each of the 60 with its own adder (an indexed read-modify-write
+    made 15:1 multiplexers in front of four shared adders, which did not route on the 85F).
+    At a frame's ``last`` pixel the sums go to ``summary``; the next frame's pixels wait
+    until it has been taken.
 
     Members
     -------
@@ -57,31 +59,31 @@ class KeyPointSums(wiring.Component):
         with m.If(fire):
             m.d.sync += [u.eq(Mux(cu == p.width - 1, 0, cu + 1)),
                          v.eq(Mux(cu == p.width - 1, cv + 1, cv))]
-        # stage 1: products
-        s1_v, s1_last = Signal(), Signal()
-        s1_part = Signal(4)
+        # stage 1: products and the part decoded to one hot
+        s1_last = Signal()
+        s1_hit = Signal(N_PARTS)
         s1_w, s1_wu, s1_wv, s1_ws = Signal(8), Signal(16), Signal(16), Signal(16)
-        m.d.sync += [s1_v.eq(fire & (px.part != 0)), s1_last.eq(fire & px.last),
-                     s1_part.eq(px.part), s1_w.eq(px.weight), s1_wu.eq(px.weight * cu),
-                     s1_wv.eq(px.weight * cv), s1_ws.eq(px.weight * px.s)]
-        # stage 2: accumulate (registers: back-to-back pixels of one part need no forwarding)
-        acc = {k: Array(Signal(bits, name=f"{k}{j}") for j in range(N_PARTS))
-               for k, bits in (("w", wb), ("wu", mb), ("wv", mb), ("ws", mb))}
+        m.d.sync += [s1_last.eq(fire & px.last), s1_w.eq(px.weight),
+                     s1_wu.eq(px.weight * cu), s1_wv.eq(px.weight * cv),
+                     s1_ws.eq(px.weight * px.s)]
+        for j in range(N_PARTS):
+            m.d.sync += s1_hit[j].eq(fire & (px.part == j + 1))
+        # stage 2: each accumulator adds its own term (no read multiplexer: back-to-back
+        # pixels of one part need no forwarding); at the frame's last pixel the sums, with
+        # that pixel, go to the summary and the accumulators restart from zero
         add = {"w": s1_w, "wu": s1_wu, "wv": s1_wv, "ws": s1_ws}
         out = keypoint_summary_layout(p)
         sum_data = Signal(out)
-        s1_idx = Signal(range(N_PARTS))
-        m.d.comb += s1_idx.eq(s1_part - 1)
+        for j, name in enumerate(PART_NAMES):
+            for k, prefix in (("w", "kw"), ("wu", "ku"), ("wv", "kv"), ("ws", "ks")):
+                acc = Signal(wb if k == "w" else mb, name=f"acc_{prefix}_{name}")
+                nxt = acc + Mux(s1_hit[j], add[k], 0)
+                with m.If(s1_last):
+                    m.d.sync += [sum_data[f"{prefix}_{name}"].eq(nxt), acc.eq(0)]
+                with m.Elif(s1_hit[j]):
+                    m.d.sync += acc.eq(nxt)
         with m.If(s1_last):
-            # this frame's sums (with its last pixel) to the summary, the accumulators cleared
-            for j, name in enumerate(PART_NAMES):
-                for k, prefix in (("w", "kw"), ("wu", "ku"), ("wv", "kv"), ("ws", "ks")):
-                    cur = acc[k][j] + Mux(s1_v & (s1_idx == j), add[k], 0)
-                    m.d.sync += [sum_data[f"{prefix}_{name}"].eq(cur), acc[k][j].eq(0)]
             m.d.sync += sum_valid.eq(1)
-        with m.Elif(s1_v):
-            for k in acc:
-                m.d.sync += acc[k][s1_idx].eq(acc[k][s1_idx] + add[k])
         with m.If(fire & px.last):
             m.d.sync += done.eq(1)
         with m.If(self.summary.valid & self.summary.ready):

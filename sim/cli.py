@@ -149,9 +149,13 @@ def cmd_sim(args):
     print(rep.text())
     if args.waves:
         print(f"waves: {args.waves}")
-    _write_json(args.json, rep.to_json())
+    res = rep.to_json()
+    pose = _sim_pose(rep, clip, params) if top == "parts" else None
+    if pose is not None:
+        res["pose"] = pose["json"]
+    _write_json(args.json, res)
     if args.images:
-        from .images import depth_rgb, labels_rgb, mask_over, parts_rgb, save_row
+        from .images import depth_rgb, labels_rgb, mask_over, parts_rgb, save_row, skeleton_over
         out = Path(args.images)
         for f in rep.frames:
             row = [depth_rgb(frames[f.index]),
@@ -160,11 +164,59 @@ def cmd_sim(args):
                 row.append(mask_over(frames[f.index], f.hw["person"].astype(bool)))
             if top == "parts":
                 row.append(parts_rgb(f.hw["part"]))
+                n = rep.frames.index(f)
+                row.append(skeleton_over(frames[f.index], pose["uv"][n], pose["present"][n],
+                                         pose["posture"][n]))
             save_row(row, out / f"frame{f.index:03d}_{top}.png")
         what = "depth | segments" + (" | person mask" if top != "pcnn" else "") + (
-            " | body parts" if top == "parts" else "")
+            " | body parts | key points and posture" if top == "parts" else "")
         print(f"images: {out}/frameNNN_{top}.png ({what})")
     return 0 if rep.mismatches == 0 else 1
+
+
+def _sim_pose(rep, clip, params):
+    """Key points in metres, posture and the fall alarm from the hardware's key-point sums;
+    prints a line per frame."""
+    from golden.tree import PART_NAMES
+
+    from .camera import Intrinsics
+    from .pose_eval import camera_of, stream_pose, sums_of_summary
+    from .posture import PostureModel, PostureModelError
+    try:
+        pm = PostureModel.load()
+    except PostureModelError as e:
+        raise UsageError(str(e)) from None
+    if clip is not None:
+        intr, cam, fps = clip.intrinsics, camera_of(clip), float(clip.meta.get("fps", 30.0))
+    else:
+        from .camera import Camera
+        intr = Intrinsics.from_fov(params.width, params.height)
+        cam, fps = Camera(intrinsics=intr), 30.0
+    sums = [sums_of_summary(f.hw) for f in rep.frames]
+    pose = stream_pose(sums, intr, cam, fps, params, pm)
+    show = ("head", "torso", "l_hand", "r_hand")
+    print("")
+    print("key points (camera x, y, z in m, from the hardware's key-point sums) and posture:")
+    print(f"{'frame':>5}  {'posture':<12} " + " ".join(f"{n:>17}" for n in show)
+          + "  parts")
+    frames_json = []
+    for n, f in enumerate(rep.frames):
+        kp = pose["kp"][n]
+        cells = []
+        for name in show:
+            j = PART_NAMES.index(name)
+            cells.append(f"{'-':>17}" if not pose["present"][n][j] else
+                         "{:>5.2f} {:>5.2f} {:>5.2f}".format(*kp[j]))
+        print(f"{f.index:>5}  {pose['posture'][n]:<12} " + " ".join(cells)
+              + f"  {int(pose['present'][n].sum()):>5}")
+        frames_json.append({"frame": f.index, "posture": pose["posture"][n],
+                            "keypoints_m": {name: (None if not pose["present"][n][j] else
+                                                   [round(float(v), 4) for v in kp[j]])
+                                            for j, name in enumerate(PART_NAMES)}})
+    alarms = [rep.frames[k].index for k in pose["alarms"]]
+    print("fall alarm: " + (f"fired at frame(s) {alarms}" if alarms else "none"))
+    pose["json"] = {"frames": frames_json, "fall_alarm_frames": alarms}
+    return pose
 
 
 def cmd_verilog(args):
@@ -230,6 +282,32 @@ def _detect_overrides(pairs):
     return out
 
 
+def _train_posture(args):
+    from .evaluate import clip_paths
+    from .pose_eval import clip_poses, posture_data
+    from .posture import train_posture
+    model = _parts_model(args.model)
+    clips = clip_paths(args.data, "train")
+    X, y = posture_data(clip_poses(clips, model, progress=True))
+    pm = train_posture(X, y, seed=args.seed)
+    pm.training.update({"data": str(args.data), "parts_model": str(args.model or "shipped"),
+                        "clips": len(clips)})
+    path = pm.save(args.out)
+    leaves = sum(f < 0 for f in pm.feature)
+    print(f"wrote {path}: posture tree of {len(pm.feature)} nodes ({leaves} leaves) from "
+          f"{len(X)} frames of {len(clips)} training clip(s)")
+    _write_json(args.json, {"model": str(path), "training": pm.training})
+    return 0
+
+
+def _parts_model(path):
+    from golden.tree import Model, ModelError
+    try:
+        return Model.load(path)
+    except ModelError as e:
+        raise UsageError(str(e)) from None
+
+
 def cmd_train(args):
     from tqdm import tqdm
 
@@ -237,6 +315,8 @@ def cmd_train(args):
 
     from .evaluate import clip_paths
     from .parts_eval import part_frames, train_model
+    if args.task == "posture":
+        return _train_posture(args)
     if not 1 <= args.layers <= MAX_LAYERS:
         raise UsageError(f"--layers must be 1..{MAX_LAYERS}, not {args.layers}")
     if args.per_frame < 1:
@@ -259,14 +339,9 @@ def cmd_train(args):
 
 
 def _eval_parts(args):
-    from golden.tree import Model, ModelError
-
     from .evaluate import clip_paths
     from .parts_eval import layer_sweep, part_frames, parts_eval, plots
-    try:
-        model = Model.load(args.model)
-    except ModelError as e:
-        raise UsageError(str(e)) from None
+    model = _parts_model(args.model)
     split = None if args.split == "all" else args.split
     test = part_frames(clip_paths(args.data, split), roi=args.roi, progress=True)
     need_train = args.baseline or args.plots
@@ -286,16 +361,13 @@ def _eval_parts(args):
         res["layer_sweep"] = layer_sweep(train, test, model)
         for p in plots(args.plots, res["layer_sweep"], res):
             print(f"wrote {p}")
-    _write_json(args.json, res)
-    return 0
+    return res
 
 
-def cmd_eval(args):
+def _eval_detection(args):
     from golden.params import DEFAULT, DETECT_DEFAULT
 
     from .evaluate import clip_paths, detection_eval
-    if args.task == "parts":
-        return _eval_parts(args)
     split = None if args.split == "all" else args.split
     try:
         dp = DETECT_DEFAULT.replace(**_detect_overrides(args.set))
@@ -315,6 +387,66 @@ def cmd_eval(args):
         print(f"  {name:>16}: pixel P {c['pixel']['precision']} R {c['pixel']['recall']}, "
               f"frame P {c['frame']['precision']} R {c['frame']['recall']} "
               f"({c['frames']} frames)")
+    return res
+
+
+def _eval_pose(args, tasks, items=None):
+    """``--task joints`` / ``posture``: key points of every frame of the clips (lead-in too:
+    the fall alarm needs it), scored on the scored frames."""
+    from .evaluate import clip_paths
+    from .pose_eval import clip_poses, joints_eval, posture_eval
+    from .posture import PostureModel, PostureModelError
+    model = _parts_model(args.model)
+    pmodel = None
+    if "posture" in tasks:
+        try:
+            pmodel = PostureModel.load(args.posture_model)
+        except PostureModelError as e:
+            raise UsageError(str(e)) from None
+    split = None if args.split == "all" else args.split
+    clips = clip_paths(args.data, split)
+    print(f"eval {'+'.join(tasks)}: {len(clips)} clip(s) of split {args.split} from "
+          f"{args.data}, ROI {args.roi}")
+    items = clip_poses(clips, model, roi=args.roi, progress=True)
+    out = {}
+    common = {"split": args.split, "data": str(args.data), "roi": args.roi,
+              "model": str(args.model or "shipped")}
+    if "joints" in tasks:
+        r = joints_eval(items)
+        out["joints"] = {"task": "joints", **r, **common}
+        print(f"joints: mAP@10cm {r['map_10cm']} (fraction within 10 cm {r['accuracy_10cm']}), "
+              f"mean error {r['mean_error_m']} m over {r['visible_joints']} visible joints "
+              f"of {r['frames']} frames (coverage {r['coverage']})")
+        for name, e in r["per_joint"].items():
+            print(f"  {name:>10}: {e} m, AP {r['per_joint_map'][name]}")
+    if "posture" in tasks:
+        r = posture_eval(items, pmodel)
+        out["posture"] = {"task": "posture", **r, **common,
+                          "posture_model": str(args.posture_model or "shipped")}
+        f = r["fall"]
+        print(f"posture: accuracy {r['accuracy']} over {r['frames']} frames; fall alarm: "
+              f"{f['detected']}/{f['fall_clips']} falls, {f['false_alarms']} false alarm(s) "
+              f"in {f['non_fall_hours']} h of other clips ({f['false_alarms_per_hour']} per h)")
+        for name, a in r["per_class"].items():
+            print(f"  {name:>12}: {a}")
+    return out
+
+
+def cmd_eval(args):
+    if args.task == "parts":
+        res = _eval_parts(args)
+        _write_json(args.json, res)
+        return 0
+    if args.task == "detection":
+        _write_json(args.json, _eval_detection(args))
+        return 0
+    if args.task in ("joints", "posture"):
+        res = _eval_pose(args, (args.task,))[args.task]
+        _write_json(args.json, res)
+        return 0
+    # all
+    res = {"detection": _eval_detection(args), "parts": _eval_parts(args)}
+    res.update(_eval_pose(args, ("joints", "posture")))
     _write_json(args.json, res)
     return 0
 
@@ -380,9 +512,12 @@ def build_parser():
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("eval", help="measure accuracy on rendered clips with ground truth")
-    p.add_argument("--task", required=True, choices=["detection", "parts"],
+    p.add_argument("--task", required=True,
+                   choices=["detection", "parts", "joints", "posture", "all"],
                    help="detection: person mask precision/recall (docs/detection.md); parts: "
-                   "per-part pixel accuracy and confusion (docs/parts.md)")
+                   "per-part pixel accuracy and confusion (docs/parts.md); joints: 3D key-point "
+                   "error and mAP@10cm; posture: posture accuracy and the fall alarm "
+                   "(docs/keypoints.md); all: every task, one JSON object per task")
     p.add_argument("--data", required=True, help="folder of clips (pcnnpose render) or one clip")
     p.add_argument("--split", default="test", help="clips of this split only: test "
                    "(default, held-out subjects), train, or all")
@@ -392,9 +527,12 @@ def build_parser():
     p.add_argument("--no-floor", action="store_true", help="switch the floor gate off")
     p.add_argument("--model", default=None, help="parts: the tree model (default: the shipped "
                    "golden/models/parts.json)")
-    p.add_argument("--roi", choices=["truth", "detected"], default="truth", help="parts: "
-                   "classify the true person pixels (default: the classifier alone) or the "
-                   "golden detection's mask")
+    p.add_argument("--roi", choices=["truth", "detected"], default="truth", help="parts, "
+                   "joints, posture: classify the true person pixels (default: the classifier "
+                   "alone) or the golden detection's mask")
+    p.add_argument("--posture-model", default=None, help="posture: the posture tree "
+                   "(pcnnpose train --task posture; default: the shipped "
+                   "golden/models/posture.json)")
     p.add_argument("--baseline", action="store_true", help="parts: also train and score the "
                    "Shotton-style forest (golden/forest.py) on the same pixels")
     p.add_argument("--plots", default=None, help="parts: write Fig. 7 and Fig. 8 (PNG) here "
@@ -407,6 +545,11 @@ def build_parser():
     p.add_argument("--data", required=True, help="folder of clips (pcnnpose render --preset "
                    "paper)")
     p.add_argument("--out", required=True, help="model file to write (JSON)")
+    p.add_argument("--task", choices=["parts", "posture"], default="parts", help="parts: the "
+                   "body-part tree (default); posture: the posture tree on the key points of "
+                   "the body-part model --model")
+    p.add_argument("--model", default=None, help="posture: the body-part model whose key "
+                   "points it learns from (default: the shipped one)")
     p.add_argument("--layers", type=int, default=6, help="tree layers, 1..6 (default 6)")
     p.add_argument("--seed", type=int, default=0, help="pixel sampling seed (default 0)")
     p.add_argument("--per-frame", type=int, default=300, help="training pixels drawn per "

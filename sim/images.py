@@ -3,9 +3,10 @@
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw
 
-__all__ = ["depth_rgb", "labels_rgb", "mask_over", "save_row", "PART_COLOURS", "parts_rgb"]
+__all__ = ["depth_rgb", "labels_rgb", "mask_over", "save_row", "PART_COLOURS", "parts_rgb",
+           "BONES", "skeleton_over"]
 
 #: One colour per body part (DESIGN.md 2 order); the person's left side in cooler tones.
 PART_COLOURS = (
@@ -71,3 +72,26 @@ def save_row(images, path, scale=2, gap=4):
         img = img.resize((w * scale, h * scale), Image.NEAREST)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
+
+
+#: Skeleton edges as part-id pairs (1-based, DESIGN.md 2 order).
+BONES = ((1, 2), (2, 3), (2, 4), (2, 5), (4, 6), (6, 8), (5, 7), (7, 9), (3, 10), (3, 11),
+         (10, 12), (12, 14), (11, 13), (13, 15))
+
+
+def skeleton_over(depth, uv, present, label=None):
+    """The depth picture with the key points ``uv`` (15, 2) pixels, those ``present`` (15,)
+    joined by the skeleton's bones, and ``label`` (e.g. the posture) written in a corner."""
+    img = Image.fromarray(depth_rgb(depth))
+    d = ImageDraw.Draw(img)
+    uv = np.asarray(uv, dtype=np.float64)
+    ok = np.asarray(present, dtype=bool) & np.isfinite(uv).all(axis=1)
+    for a, b in BONES:
+        if ok[a - 1] and ok[b - 1]:
+            d.line([tuple(uv[a - 1]), tuple(uv[b - 1])], fill=(255, 255, 255), width=1)
+    for j in np.flatnonzero(ok):
+        x, y = uv[j]
+        d.rectangle([x - 1, y - 1, x + 1, y + 1], fill=PART_COLOURS[j + 1])
+    if label:
+        d.text((2, 1), str(label), fill=(255, 255, 255))
+    return np.asarray(img)

@@ -28,7 +28,15 @@ def test_sim_writes_the_json_fields(tmp_path, capsys):
     assert set(j["cycles_per_frame"]) == {"pcnn", "detect", "parts", "total"}
     assert j["stages"] == ["pcnn", "detect", "parts"] and j["mismatches_by_stage"]["parts"] == 0
     assert len(list(img.glob("*_parts.png"))) == 2
-    assert "RESULT: bit-exact" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "RESULT: bit-exact" in text and "fall alarm:" in text
+    # key points and posture per frame, from the hardware's key-point sums
+    assert [f["frame"] for f in j["pose"]["frames"]] == [0, 1]
+    assert all(set(f["keypoints_m"]) == {"head", "neck", "torso", "l_shoulder", "r_shoulder",
+                                          "l_elbow", "r_elbow", "l_hand", "r_hand", "l_hip",
+                                          "r_hip", "l_knee", "r_knee", "l_foot", "r_foot"}
+               for f in j["pose"]["frames"])
+    assert isinstance(j["pose"]["fall_alarm_frames"], list)
 
 
 def test_sim_detection_stages(tmp_path):
@@ -76,6 +84,30 @@ def test_train_and_eval_parts(tmp_path, capsys):
     assert (plots / "fig8_parts.png").stat().st_size > 1000
 
 
+def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
+    """The issue-6 tasks on a tiny paper-preset render: the JSON fields of DESIGN.md 7, and
+    a posture tree trained with ``train --task posture`` used by ``eval --posture-model``."""
+    data = _tiny_paper(tmp_path)
+    out = tmp_path / "j.json"
+    assert main(["eval", "--task", "joints", "--data", str(data), "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert {"map_10cm", "mean_error_m", "per_joint"} <= set(j) and len(j["per_joint"]) == 15
+    assert 0 <= j["map_10cm"] <= 1 and 0 < j["mean_error_m"] < 2 and j["frames"] == 3
+    pm = tmp_path / "p.json"
+    assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pm)]) == 0
+    assert json.loads(pm.read_text())["format"] == "pcnnpose-posture-tree"
+    assert main(["eval", "--task", "posture", "--data", str(data), "--posture-model", str(pm),
+                 "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert {"accuracy", "confusion", "fall"} <= set(j) and 0 <= j["accuracy"] <= 1
+    assert {"recall", "false_alarms_per_hour"} <= set(j["fall"])
+    assert sum(map(sum, j["confusion"])) == j["frames"] == 3
+    assert main(["eval", "--task", "all", "--data", str(data), "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert set(j) == {"detection", "parts", "joints", "posture"}
+    assert "per_part" in j["parts"] and "pixel" in j["detection"]
+
+
 def test_sim_pcnn_stage_alone(tmp_path):
     out = tmp_path / "s.json"
     assert main(["sim", "--frames", "1", *SMALL, "--stages", "pcnn", "--json", str(out)]) == 0
@@ -115,6 +147,10 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
     (["train", "--data", "/nonexistent", "--out", "/tmp/m.json"], "neither a clip file"),
     (["train", "--data", ".", "--out", "/tmp/m.json", "--layers", "7"], "--layers"),
     (["sim", "--model", "/nonexistent.json"], "no such model"),
+    (["eval", "--task", "posture", "--data", ".", "--posture-model", "/nonexistent.json"],
+     "cannot read"),
+    (["eval", "--task", "joints", "--data", ".", "--model", "/nonexistent.json"],
+     "no such model"),
 ])
 def test_eval_bad_usage(argv, message, capsys):
     assert main(argv) == 2

@@ -1,0 +1,270 @@
+"""Posture per frame and the fall alarm, from the 3D key points (host side; DESIGN.md 3.6,
+docs/keypoints.md 3-4).
+
+* Input: a clip's key points in world coordinates (``sim.pose_eval.ClipPose.world``: Z up, floor
+  at 0, from the clip's camera mounting) and their confidences (weight sums). Everything here is
+  causal: frame ``k`` uses frames ``<= k`` only, as a live system would.
+* Posture: :func:`features` (heights of the head, neck, torso, hips, knees and hands; hands
+  above the shoulders; trunk tilt; vertical and horizontal extent; horizontal and vertical
+  speed) -> a shallow decision tree learned on the training split's frames
+  (:func:`train_posture`), shipped as ``golden/models/posture.json`` (:class:`PostureModel`).
+* Fall alarm (:class:`FallAlarm`): a fast drop of the upper body of a well-seen person, then
+  a second in which the person is only seen lying low, or not seen.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .body import J
+
+__all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelError",
+           "train_posture", "default_posture_path", "FallAlarm", "fall_events", "SEEN_PARTS",
+           "cut_by_edge", "EDGE_PX", "upper_height", "postures", "NO_PERSON"]
+
+#: The classes the camera issue labels (``sim.motion.POSTURES``).
+POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
+
+FEATURES = ("head_z", "neck_z", "torso_z", "hip_z", "knee_z", "hand_z", "hand_above_shoulder",
+            "upper_z", "top_z", "tilt", "extent_z", "extent_xy", "speed_xy", "speed_z")
+
+#: A part has a key point when its weight sum reaches this (one full-weight pixel).
+MIN_CONF = 255
+#: A frame sees the person well with at least this many parts present.
+SEEN_PARTS = 9
+_SPEED_XY_FRAMES = 8
+_SPEED_Z_FRAMES = 5
+_MEDIAN_FRAMES = 3
+
+
+def _filled(world, conf):
+    """Missing key points (confidence below MIN_CONF) take the mean of the frame's present
+    ones; a frame without any keeps the previous frame's (zeros before the first)."""
+    w = np.array(world, dtype=np.float64)
+    ok = (np.asarray(conf) >= MIN_CONF) & np.isfinite(w[..., 0])
+    for k in range(len(w)):
+        if not ok[k].any():
+            w[k] = w[k - 1] if k else 0.0
+        elif not ok[k].all():
+            w[k, ~ok[k]] = w[k, ok[k]].mean(axis=0)
+    return w
+
+
+def _causal_median(x, n):
+    out = np.empty_like(x)
+    for k in range(len(x)):
+        out[k] = np.median(x[max(0, k - n + 1):k + 1], axis=0)
+    return out
+
+
+def _rate(x, n, fps):
+    idx = np.arange(len(x))
+    lo = np.maximum(idx - n, 0)
+    return (x[idx] - x[lo]) / (np.maximum(idx - lo, 1)[:, None] / fps if x.ndim == 2
+                               else np.maximum(idx - lo, 1) / fps)
+
+
+def upper_height(world, conf):
+    """(T,) the upper body's height: median Z of the head, neck and torso key points (filled,
+    causal 3-frame median)."""
+    w = _causal_median(_filled(world, conf), _MEDIAN_FRAMES)
+    return np.median(w[:, [J["head"], J["neck"], J["torso"]], 2], axis=1)
+
+
+def features(world, conf, fps):
+    """(T, len(FEATURES)) posture features of a clip's key points."""
+    w = _causal_median(_filled(world, conf), _MEDIAN_FRAMES)
+    z = w[:, :, 2]
+    hip = 0.5 * (w[:, J["l_hip"]] + w[:, J["r_hip"]])
+    up = w[:, J["neck"]] - hip
+    tilt = np.degrees(np.arccos(np.clip(up[:, 2] / np.maximum(np.linalg.norm(up, axis=1),
+                                                              1e-6), -1, 1)))
+    hands = np.maximum(z[:, J["l_hand"]], z[:, J["r_hand"]])
+    shoulders = 0.5 * (z[:, J["l_shoulder"]] + z[:, J["r_shoulder"]])
+    upper = np.median(z[:, [J["head"], J["neck"], J["torso"]]], axis=1)
+    top = z[:, [J["head"], J["neck"], J["l_shoulder"], J["r_shoulder"]]].max(axis=1)
+    knee = 0.5 * (z[:, J["l_knee"]] + z[:, J["r_knee"]])
+    ext_z = z.max(axis=1) - z.min(axis=1)
+    ext_xy = np.linalg.norm(w[:, :, :2].max(axis=1) - w[:, :, :2].min(axis=1), axis=1)
+    speed_xy = np.linalg.norm(_rate(hip[:, :2], _SPEED_XY_FRAMES, fps), axis=1)
+    speed_z = _rate(upper, _SPEED_Z_FRAMES, fps)
+    return np.stack([z[:, J["head"]], z[:, J["neck"]], z[:, J["torso"]], hip[:, 2], knee,
+                     hands, hands - shoulders, upper, top, tilt, ext_z, ext_xy, speed_xy,
+                     speed_z], axis=1)
+
+
+class PostureModelError(ValueError):
+    """A posture model file that cannot be used."""
+
+
+def default_posture_path():
+    return Path(__file__).resolve().parent.parent / "golden" / "models" / "posture.json"
+
+
+@dataclass
+class PostureModel:
+    """A binary decision tree over :data:`FEATURES`: node ``i`` tests ``x[feature[i]] <=
+    threshold[i]`` (left) or not (right); leaves (``feature == -1``) hold ``label``."""
+
+    feature: list
+    threshold: list
+    left: list
+    right: list
+    label: list
+    training: dict
+
+    FORMAT = "pcnnpose-posture-tree"
+
+    def predict(self, X):
+        X = np.asarray(X, dtype=np.float64)
+        node = np.zeros(len(X), dtype=np.int64)
+        feat = np.asarray(self.feature)
+        thr = np.asarray(self.threshold)
+        left, right = np.asarray(self.left), np.asarray(self.right)
+        for _ in range(len(feat)):
+            f = feat[node]
+            inner = f >= 0
+            if not inner.any():
+                break
+            go_left = X[np.arange(len(X)), np.maximum(f, 0)] <= thr[node]
+            node = np.where(inner, np.where(go_left, left[node], right[node]), node)
+        return np.asarray(POSTURES)[np.asarray(self.label)[node]]
+
+    def to_json(self):
+        return {"format": self.FORMAT, "version": 1, "features": list(FEATURES),
+                "classes": list(POSTURES), "feature": self.feature,
+                "threshold": [round(float(t), 6) for t in self.threshold], "left": self.left,
+                "right": self.right, "label": self.label, "training": self.training}
+
+    def save(self, path):
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(self.to_json(), indent=1) + "\n")
+        return p
+
+    @classmethod
+    def load(cls, path=None):
+        p = Path(path) if path is not None else default_posture_path()
+        try:
+            d = json.loads(p.read_text())
+        except OSError as e:
+            raise PostureModelError(f"posture model {p}: cannot read ({e.strerror})") from None
+        except json.JSONDecodeError as e:
+            raise PostureModelError(f"posture model {p}: not JSON ({e})") from None
+        if not isinstance(d, dict) or d.get("format") != cls.FORMAT:
+            raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} file")
+        if d.get("features") != list(FEATURES) or d.get("classes") != list(POSTURES):
+            raise PostureModelError(f"posture model {p}: made for other features or classes")
+        try:
+            n = len(d["feature"])
+            m = cls([int(x) for x in d["feature"]], [float(x) for x in d["threshold"]],
+                    [int(x) for x in d["left"]], [int(x) for x in d["right"]],
+                    [int(x) for x in d["label"]], dict(d.get("training", {})))
+        except (KeyError, TypeError, ValueError) as e:
+            raise PostureModelError(f"posture model {p}: bad field ({e})") from None
+        ok = n > 0 and all(len(getattr(m, a)) == n
+                           for a in ("threshold", "left", "right", "label"))
+        ok = ok and all(-1 <= f < len(FEATURES) for f in m.feature)
+        ok = ok and all(f < 0 or (0 < a < n and 0 < b < n)
+                        for f, a, b in zip(m.feature, m.left, m.right))
+        ok = ok and all(0 <= c < len(POSTURES) for c in m.label)
+        if not ok:
+            raise PostureModelError(f"posture model {p}: inconsistent tree arrays")
+        return m
+
+
+#: The posture reported for a frame without any key point.
+NO_PERSON = "none"
+
+
+def postures(pmodel, world, conf, fps):
+    """Posture names of a clip's frames (:data:`NO_PERSON` where no part has a key point)."""
+    out = pmodel.predict(features(world, conf, fps)).astype("<U12")
+    out[~(np.asarray(conf) >= MIN_CONF).any(axis=1)] = NO_PERSON
+    return out
+
+
+def train_posture(X, y, max_depth=6, min_leaf=50, seed=0):
+    """Learn the tree on training frames ``X`` (features) with labels ``y`` (names)."""
+    from sklearn.tree import DecisionTreeClassifier
+    y = np.asarray(y)
+    bad = set(np.unique(y)) - set(POSTURES)
+    if bad:
+        raise ValueError(f"posture labels not in {POSTURES}: {sorted(bad)}")
+    idx = np.array([POSTURES.index(v) for v in y])
+    clf = DecisionTreeClassifier(max_depth=max_depth, min_samples_leaf=min_leaf,
+                                 random_state=seed).fit(X, idx)
+    t = clf.tree_
+    label = [int(clf.classes_[np.argmax(v)]) for v in t.value[:, 0, :]]
+    feat = [int(f) if f >= 0 else -1 for f in t.feature]
+    return PostureModel(feat, [float(v) for v in t.threshold],
+                        [int(v) for v in t.children_left], [int(v) for v in t.children_right],
+                        label, {"frames": int(len(X)), "max_depth": max_depth,
+                                "min_leaf": min_leaf, "seed": seed})
+
+
+@dataclass
+class FallAlarm:
+    """Causal fall detector over a clip's frames.
+
+    A *drop* at a frame ``k`` that sees the person well (at least ``SEEN_PARTS`` parts): some
+    well-seen frame at most ``window_s`` earlier had the upper body (:func:`upper_height`)
+    ``drop_m`` or more higher. The drop becomes an alarm ``hold_s`` later unless a well-seen
+    frame in between has the upper body above ``lying_m``: the person must end up lying low,
+    or out of sight (a person lying on the floor near an SR4000 mounted at 1.2 m is below its
+    field of view). After an alarm it re-arms when the person is seen above ``lying_m``.
+    The figures were set from the training split (docs/keypoints.md 4).
+    """
+
+    drop_m: float = 0.4
+    window_s: float = 0.4
+    lying_m: float = 0.5
+    hold_s: float = 1.0
+
+    def run(self, world, conf, fps, cut=None):
+        """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
+        is cut by the left, right or top edge of the image (:func:`cut_by_edge`); they do
+        not count as seeing the person well (walking out of view looks like a drop)."""
+        h = upper_height(world, conf)
+        seen = (np.asarray(conf) >= MIN_CONF).sum(axis=1) >= SEEN_PARTS
+        if cut is not None:
+            seen &= ~np.asarray(cut, dtype=bool)
+        win = max(1, int(round(self.window_s * fps)))
+        hold = max(1, int(round(self.hold_s * fps)))
+        fired, pending, armed = [], None, True
+        for k in range(len(h)):
+            if seen[k] and h[k] > self.lying_m:
+                pending = None
+                armed = True
+            if armed and pending is None and seen[k]:
+                past = [a for a in range(max(0, k - win), k) if seen[a]]
+                if past and max(h[a] for a in past) - h[k] >= self.drop_m:
+                    pending = k
+            if pending is not None and k - pending >= hold:
+                fired.append(k)
+                pending, armed = None, False
+        return fired
+
+
+#: A key point this close (pixels) to the left, right or top edge: the person is cut off.
+EDGE_PX = 6
+
+
+def cut_by_edge(kp, conf, intrinsics):
+    """(T,) bool: a present key point (camera coordinates ``kp`` (T, 15, 3)) projects within
+    ``EDGE_PX`` of the image's left, right or top edge."""
+    uv = intrinsics.project(kp)
+    ok = (np.asarray(conf) >= MIN_CONF) & np.isfinite(uv[..., 0])
+    u, v = np.where(ok, uv[..., 0], intrinsics.width / 2), np.where(ok, uv[..., 1],
+                                                                     intrinsics.height / 2)
+    near = (u < EDGE_PX) | (u > intrinsics.width - 1 - EDGE_PX) | (v < EDGE_PX)
+    return (near & ok).any(axis=1)
+
+
+def fall_events(postures):
+    """True when a clip's posture labels contain a fall."""
+    return bool(np.any(np.asarray(postures) == "falling"))

@@ -1,0 +1,240 @@
+"""Key points in metres, the joints metric, posture and the fall alarm (issue 6)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from golden.keypoints import SURFACE_OFFSET_MM, KeySums, key_points, nearness_mm
+from golden.params import DEFAULT
+from golden.pcnn import stimulus
+from golden.tree import N_PARTS, PART_NAMES
+from sim.body import J
+from sim.camera import Camera, Intrinsics
+from sim.pose_eval import _ap, joints_eval
+from sim.posture import (
+    FEATURES,
+    POSTURES,
+    FallAlarm,
+    PostureModel,
+    PostureModelError,
+    cut_by_edge,
+    postures,
+    train_posture,
+)
+
+INTR = Intrinsics()
+
+
+def test_nearness_inverts_the_stimulus_within_half_a_step():
+    d = np.arange(600, 8000, 7, dtype=np.uint16)
+    s = stimulus(d.reshape(1, -1)).ravel()
+    ok = s > 1                                   # 1 = at or beyond the far end
+    assert np.abs(nearness_mm(s[ok]) - d[ok]).max() <= 16
+
+
+def _sums(u, v, s, w=255, part=0):
+    z = np.zeros(N_PARTS, dtype=np.int64)
+    ks = KeySums(z.copy(), z.copy(), z.copy(), z.copy())
+    ks.w[part], ks.wu[part], ks.wv[part], ks.ws[part] = 2 * w, 2 * w * u, 2 * w * v, 2 * w * s
+    return ks
+
+
+def test_key_points_back_project_the_centroid_with_the_surface_offset():
+    ks = _sums(120, 30, 100, part=2)             # torso
+    z_mm = nearness_mm(100) + SURFACE_OFFSET_MM[2]
+    kp = key_points(ks, INTR.fx, INTR.fy, INTR.cx, INTR.cy)
+    assert np.allclose(kp[2], INTR.backproject(120, 30, z_mm))
+    assert np.isnan(kp[0]).all() and np.isnan(kp[14]).all()
+    plain = key_points(ks, INTR.fx, INTR.fy, INTR.cx, INTR.cy, offsets_mm=np.zeros(N_PARTS))
+    assert plain[2, 2] == pytest.approx(nearness_mm(100) / 1000)
+    assert SURFACE_OFFSET_MM[2] > 30             # the torso's joint lies well behind its skin
+    # below one full-weight pixel there is no key point
+    assert np.isnan(key_points(_sums(5, 5, 50, w=100), INTR.fx, INTR.fy, INTR.cx,
+                               INTR.cy)[0]).all()
+
+
+class _Clip:
+    def __init__(self, joints, parts, depth):
+        self.joints, self.parts, self.depth = joints, parts, depth
+        self.frames = len(joints)
+
+
+class _Pose:
+    def __init__(self, kp, conf):
+        self.kp, self.conf, self.lead_in = kp, conf, 0
+
+
+def _joint_case(shift):
+    T = 4
+    joints = np.random.default_rng(0).uniform(-1, 3, (T, N_PARTS, 3))
+    parts = np.zeros((T, 20, 20), dtype=np.uint8)
+    for j in range(N_PARTS - 1):                 # r_foot (part 15) is never visible
+        parts[:, j, :] = j + 1
+    depth = np.full((T, 20, 20), 2000, dtype=np.uint16)
+    kp = joints + np.array([shift, 0, 0])
+    return _Clip(joints, parts, depth), _Pose(kp, np.full((T, N_PARTS), 1000.0))
+
+
+def test_joints_metric_on_hand_made_cases():
+    r = joints_eval([_joint_case(0.0)])
+    assert r["map_10cm"] == 1.0 and r["mean_error_m"] == 0 and r["visible_joints"] == 4 * 14
+    assert r["per_joint"]["r_foot"] is None      # invisible: neither scored nor a miss
+    r = joints_eval([_joint_case(0.05)])
+    assert r["map_10cm"] == 1.0 and r["mean_error_m"] == pytest.approx(0.05)
+    r = joints_eval([_joint_case(0.2)])
+    assert r["map_10cm"] == 0.0 and r["accuracy_10cm"] == 0.0
+    # a visible joint without a key point is a miss
+    clip, pose = _joint_case(0.0)
+    pose.kp[:2, 0] = np.nan
+    r = joints_eval([(clip, pose)])
+    assert r["per_joint_map"]["head"] == 0.5 and r["per_joint"]["head"] == 0.0
+
+
+def test_average_precision_ranks_by_confidence():
+    # two hits, one miss; the miss ranked first halves the precision of the hits
+    assert _ap(np.array([3.0, 2, 1]), np.array([True, True, False]), 2) == 1.0
+    assert _ap(np.array([1.0, 2, 3]), np.array([True, True, False]), 2) == pytest.approx(
+        (1 / 2 + 2 / 3) / 2)
+    assert _ap(np.array([1.0]), np.array([True]), 4) == 0.25
+
+
+# --- fall alarm on synthetic key-point tracks --------------------------------------------
+
+def _track(upper, fps=30.0, x=0.0):
+    """World key points whose head, neck and torso are at height ``upper`` (T,), legs below."""
+    upper = np.asarray(upper, dtype=np.float64)
+    T = len(upper)
+    w = np.zeros((T, N_PARTS, 3))
+    w[:, :, 0] = x
+    w[:, :, 1] = 3.0
+    for name in ("head", "neck", "torso"):
+        w[:, J[name], 2] = upper + 0.1 * (name == "head")
+    for j in range(N_PARTS):
+        if j not in (J["head"], J["neck"], J["torso"]):
+            w[:, j, 2] = 0.5 * upper
+    return w, np.full((T, N_PARTS), 2000.0)
+
+
+def _ramp(start, end, seconds, before=30, after=60, fps=30):
+    n = max(1, int(seconds * fps))
+    return np.concatenate([np.full(before, start), np.linspace(start, end, n),
+                           np.full(after, end)])
+
+
+def test_fall_alarm_fires_for_a_fast_drop_to_the_floor():
+    w, c = _track(_ramp(1.3, 0.2, 0.5))
+    fired = FallAlarm().run(w, c, 30.0)
+    assert len(fired) == 1 and 30 + 15 <= fired[0] <= 30 + 15 + 31
+
+
+def test_fall_alarm_fires_when_the_person_drops_out_of_sight():
+    w, c = _track(_ramp(1.3, 0.6, 0.25, after=40))
+    c[30 + 8:] = 0                                   # lying below the field of view
+    assert len(FallAlarm().run(w, c, 30.0)) == 1
+
+
+@pytest.mark.parametrize("what, upper", [
+    ("lying down slowly", _ramp(1.3, 0.2, 4.0)),
+    ("sitting down fast", _ramp(1.3, 0.85, 0.3)),
+    ("bending", _ramp(1.3, 0.95, 0.4)),
+    ("standing", np.full(120, 1.3)),
+])
+def test_fall_alarm_stays_quiet(what, upper):
+    w, c = _track(upper)
+    assert FallAlarm().run(w, c, 30.0) == [], what
+
+
+def test_fall_alarm_ignores_a_person_cut_by_the_image_edge():
+    # walking out of the side of the view: the visible key points sink as the body leaves
+    w, c = _track(_ramp(1.3, 0.6, 0.3, after=40))
+    c[30 + 9:] = 0
+    cam = Camera(intrinsics=INTR)
+    kp = cam.world_to_camera(w)
+    uv = INTR.project(kp)
+    assert not cut_by_edge(kp, c, INTR).any() and np.isfinite(uv).all()
+    assert len(FallAlarm().run(w, c, 30.0)) == 1
+    edge = np.zeros(len(w), dtype=bool)
+    edge[30:] = True
+    assert FallAlarm().run(w, c, 30.0, cut=edge) == []
+    # and cut_by_edge sees key points at the border
+    kp2 = kp.copy()
+    kp2[:, 0, 0] = (1 - INTR.cx) / INTR.fx * kp2[:, 0, 2]       # head at column 1
+    assert cut_by_edge(kp2, c, INTR)[:39].all() and not cut_by_edge(kp2, c, INTR)[39:].any()
+
+
+# --- posture tree -------------------------------------------------------------------------
+
+def _stump(f, thr, lo, hi):
+    return PostureModel([f, -1, -1], [thr, 0, 0], [1, -1, -1], [2, -1, -1],
+                        [0, POSTURES.index(lo), POSTURES.index(hi)], {})
+
+
+def test_posture_tree_predicts_and_round_trips(tmp_path):
+    m = _stump(FEATURES.index("upper_z"), 0.5, "lying", "standing")
+    X = np.zeros((2, len(FEATURES)))
+    X[1, FEATURES.index("upper_z")] = 1.2
+    assert list(m.predict(X)) == ["lying", "standing"]
+    p = m.save(tmp_path / "p.json")
+    assert list(PostureModel.load(p).predict(X)) == ["lying", "standing"]
+
+
+def test_posture_tree_learns_a_separable_rule():
+    rng = np.random.default_rng(1)
+    X = rng.uniform(0, 2, (400, len(FEATURES)))
+    y = np.where(X[:, FEATURES.index("upper_z")] < 0.6, "lying", "standing")
+    m = train_posture(X, y, max_depth=2, min_leaf=5)
+    assert (m.predict(X) == y).mean() > 0.97
+    with pytest.raises(ValueError, match="not in"):
+        train_posture(X, np.full(400, "dancing"))
+
+
+def test_no_key_points_means_no_posture():
+    m = _stump(0, 0.5, "lying", "standing")
+    w, c = _track(np.full(5, 1.3))
+    c[2] = 0
+    assert list(postures(m, w, c, 30.0)) == ["standing"] * 2 + ["none"] + ["standing"] * 2
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{", "not JSON"),
+    ('{"format": "x"}', "not a pcnnpose-posture-tree"),
+    (json.dumps({"format": "pcnnpose-posture-tree", "features": ["a"],
+                 "classes": list(POSTURES)}), "other features"),
+])
+def test_bad_posture_model_files(tmp_path, text, message):
+    p = tmp_path / "bad.json"
+    p.write_text(text)
+    with pytest.raises(PostureModelError, match=message):
+        PostureModel.load(p)
+
+
+def test_inconsistent_posture_tree_is_refused(tmp_path):
+    d = _stump(0, 0.5, "lying", "standing").to_json()
+    d["left"][0] = 7
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(PostureModelError, match="inconsistent"):
+        PostureModel.load(p)
+
+
+def test_shipped_posture_model_loads():
+    m = PostureModel.load()
+    assert len(m.feature) > 3 and m.training["frames"] > 1000
+
+
+def test_key_points_of_true_parts_land_near_the_joints():
+    """The centroid method itself, fed the true part labels of the demo clip: within a few
+    centimetres of the joints, and the surface correction brings them closer."""
+    from sim.cli import demo_clip
+    from sim.dataset import load_clip
+    from sim.pose_eval import clip_pose
+    clip = load_clip(demo_clip())
+    clip.meta["lead_in"] = 0
+    with_off = joints_eval([(clip, clip_pose(clip, None, parts=clip.parts))])
+    no_off = joints_eval([(clip, clip_pose(clip, None, parts=clip.parts,
+                                           offsets=np.zeros(N_PARTS)))])
+    assert with_off["mean_error_m"] < 0.08 and with_off["map_10cm"] > 0.75
+    assert with_off["mean_error_m"] < no_off["mean_error_m"]
+    assert set(with_off["per_joint"]) == set(PART_NAMES)
+    assert DEFAULT.width == clip.depth.shape[2]
