@@ -424,7 +424,9 @@ def _eval_pose(args, tasks, items=None):
         out["posture"] = {"task": "posture", **r, **common,
                           "posture_model": str(args.posture_model or "shipped")}
         f = r["fall"]
-        print(f"posture: accuracy {r['accuracy']} over {r['frames']} frames; fall alarm: "
+        print(f"posture: accuracy {r['accuracy']} over {r['frames']} frames "
+              f"({r['accuracy_seen']} over the {r['frames_seen']} where the person is seen); "
+              "fall alarm: "
               f"{f['detected']}/{f['fall_clips']} falls, {f['false_alarms']} false alarm(s) "
               f"in {f['non_fall_hours']} h of other clips ({f['false_alarms_per_hour']} per h)")
         for name, a in r["per_class"].items():

@@ -32,6 +32,8 @@ __all__ = ["VISIBLE_PIXELS", "HIT_M", "ClipPose", "clip_pose", "clip_poses", "ca
 
 VISIBLE_PIXELS = 10
 HIT_M = 0.10
+#: Posture frames in which the camera sees the person: at least this many valid true pixels.
+SEEN_PIXELS = 100
 
 
 @dataclass
@@ -212,13 +214,15 @@ def posture_eval(items, pmodel, alarm=None):
     whole clips: recall over the clips with a fall, false alarms per hour over the others."""
     from .posture import NO_PERSON, POSTURES, FallAlarm, cut_by_edge, fall_events, postures
     alarm = FallAlarm() if alarm is None else alarm
-    y, pred = [], []
+    y, pred, seen = [], [], []
     for clip, pose in items:
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
         y.extend(np.asarray(clip.posture)[pose.lead_in:])
         pred.extend(postures(pmodel, pose.world, pose.conf, pose.fps)[pose.lead_in:])
-    y, pred = np.asarray(y), np.asarray(pred)
+        seen.extend((clip.person[k] & (clip.depth[k] > 0)).sum() >= SEEN_PIXELS
+                    for k in range(pose.lead_in, clip.frames))
+    y, pred, seen = np.asarray(y), np.asarray(pred), np.asarray(seen, dtype=bool)
     cols = POSTURES + (NO_PERSON,)
     conf = np.zeros((len(POSTURES), len(cols)), dtype=np.int64)
     for t, p in zip(y, pred):
@@ -248,6 +252,9 @@ def posture_eval(items, pmodel, alarm=None):
                 false_clips.append(name)
     hours = seconds / 3600.0
     return {"accuracy": round(float((pred == y).mean()), 4) if len(y) else None,
+            "accuracy_seen": (round(float((pred[seen] == y[seen]).mean()), 4) if seen.any()
+                              else None), "frames_seen": int(seen.sum()),
+            "seen_rule": f"true person >= {SEEN_PIXELS} valid pixels",
             "per_class": per, "classes": list(POSTURES), "predicted": list(cols),
             "confusion": conf.tolist(),
             "frames": int(len(y)),

@@ -43,14 +43,22 @@ _MEDIAN_FRAMES = 3
 
 def _filled(world, conf):
     """Missing key points (confidence below MIN_CONF) take the mean of the frame's present
-    ones; a frame without any keeps the previous frame's (zeros before the first)."""
+    ones; a frame without any keeps the previous frame's. Frames before the first with a key
+    point take that frame's (they are reported as ``NO_PERSON`` anyway; this keeps the speeds
+    of the first frames with a person from measuring a jump from nothing)."""
     w = np.array(world, dtype=np.float64)
     ok = (np.asarray(conf) >= MIN_CONF) & np.isfinite(w[..., 0])
+    any_ok = ok.any(axis=1)
+    if not any_ok.any():
+        return np.zeros_like(w)
     for k in range(len(w)):
-        if not ok[k].any():
-            w[k] = w[k - 1] if k else 0.0
+        if not any_ok[k]:
+            if k:
+                w[k] = w[k - 1]
         elif not ok[k].all():
             w[k, ~ok[k]] = w[k, ok[k]].mean(axis=0)
+    first = int(np.argmax(any_ok))
+    w[:first] = w[first]
     return w
 
 

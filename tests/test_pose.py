@@ -238,3 +238,13 @@ def test_key_points_of_true_parts_land_near_the_joints():
     assert with_off["mean_error_m"] < no_off["mean_error_m"]
     assert set(with_off["per_joint"]) == set(PART_NAMES)
     assert DEFAULT.width == clip.depth.shape[2]
+
+
+def test_speeds_do_not_jump_when_the_person_appears():
+    from sim.posture import features
+    w, c = _track(np.full(12, 1.3))
+    c[:3] = 0                                        # nobody in the first three frames
+    w[:3] = np.nan
+    F = features(w, c, 30.0)
+    assert np.abs(F[:, FEATURES.index("speed_z")]).max() < 1e-9
+    assert np.abs(F[:, FEATURES.index("speed_xy")]).max() < 1e-9
