@@ -390,7 +390,7 @@ def _eval_detection(args):
     return res
 
 
-def _eval_pose(args, tasks, items=None):
+def _eval_pose(args, tasks):
     """``--task joints`` / ``posture``: key points of every frame of the clips (lead-in too:
     the fall alarm needs it), scored on the scored frames."""
     from .evaluate import clip_paths
