@@ -406,10 +406,11 @@ def _eval_pose(args, tasks):
     split = None if args.split == "all" else args.split
     clips = clip_paths(args.data, split)
     print(f"eval {'+'.join(tasks)}: {len(clips)} clip(s) of split {args.split} from "
-          f"{args.data}, ROI {args.roi}")
-    items = clip_poses(clips, model, roi=args.roi, progress=True)
+          f"{args.data}, ROI {args.roi}, {args.labels} part labels")
+    items = clip_poses(clips, model, roi=args.roi, progress=True, labels=args.labels)
     out = {}
     common = {"split": args.split, "data": str(args.data), "roi": args.roi,
+              "labels": args.labels,
               "model": str(args.model or "shipped")}
     if "joints" in tasks:
         r = joints_eval(items)
@@ -532,6 +533,9 @@ def build_parser():
     p.add_argument("--roi", choices=["truth", "detected"], default="truth", help="parts, "
                    "joints, posture: classify the true person pixels (default: the classifier "
                    "alone) or the golden detection's mask")
+    p.add_argument("--labels", choices=["tree", "truth"], default="tree", help="joints, "
+                   "posture: the body-part tree's labels (default) or the true part labels "
+                   "(the key-point method alone)")
     p.add_argument("--posture-model", default=None, help="posture: the posture tree "
                    "(pcnnpose train --task posture; default: the shipped "
                    "golden/models/posture.json)")

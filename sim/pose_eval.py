@@ -177,8 +177,12 @@ def surface_offsets(clips, params=DEFAULT):
 
 
 
-def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progress=False):
-    """[(clip, ClipPose)] for ``clips`` [(path, Clip)]."""
+def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progress=False,
+               labels="tree"):
+    """[(clip, ClipPose)] for ``clips`` [(path, Clip)]. ``labels="truth"``: the clips' true
+    part labels instead of the tree's (the key-point method alone; ``roi`` is then moot)."""
+    if labels not in ("tree", "truth"):
+        raise ValueError(f"labels must be 'tree' or 'truth', not {labels!r}")
     it = clips
     if progress:
         from tqdm import tqdm
@@ -188,24 +192,25 @@ def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progre
         if clip.depth.shape[1:] != (params.height, params.width):
             raise ValueError(f"{path} has frames {clip.depth.shape[2]}x{clip.depth.shape[1]}, "
                              f"parameters say {params.width}x{params.height}")
-        pose = clip_pose(clip, model, roi, params, dp)
+        if labels == "truth" and clip.parts is None:
+            raise ValueError(f"{path} has no body-part ground truth (parts map)")
+        pose = clip_pose(clip, model, roi, params, dp,
+                         parts=clip.parts if labels == "truth" else None)
         pose.name = str(path)
         out.append((clip, pose))
     return out
 
 
-def posture_data(items, scored=False):
-    """``(X, y)``: posture features and labels of the frames of ``items`` [(clip, ClipPose)]
-    (every frame, or the scored ones only)."""
+def posture_data(items):
+    """``(X, y)``: posture features and labels of every frame of ``items`` [(clip,
+    ClipPose)] (the training set of the posture tree)."""
     from .posture import features
     X, y = [], []
     for clip, pose in items:
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
-        F = features(pose.world, pose.conf, pose.fps)
-        s = slice(pose.lead_in if scored else 0, None)
-        X.append(F[s])
-        y.append(np.asarray(clip.posture)[s])
+        X.append(features(pose.world, pose.conf, pose.fps))
+        y.append(np.asarray(clip.posture))
     return np.concatenate(X), np.concatenate(y)
 
 

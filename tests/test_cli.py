@@ -93,6 +93,11 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     j = json.loads(out.read_text())
     assert {"map_10cm", "mean_error_m", "per_joint"} <= set(j) and len(j["per_joint"]) == 15
     assert 0 <= j["map_10cm"] <= 1 and 0 < j["mean_error_m"] < 2 and j["frames"] == 3
+    # the key-point method alone, on the true part labels, is far closer
+    assert main(["eval", "--task", "joints", "--data", str(data), "--labels", "truth",
+                 "--json", str(tmp_path / "t.json")]) == 0
+    t = json.loads((tmp_path / "t.json").read_text())
+    assert t["labels"] == "truth" and t["mean_error_m"] < min(0.1, j["mean_error_m"])
     pm = tmp_path / "p.json"
     assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pm)]) == 0
     assert json.loads(pm.read_text())["format"] == "pcnnpose-posture-tree"
