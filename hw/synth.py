@@ -22,17 +22,18 @@ MAX_PORT_BITS = 300
 
 
 def _shell_class():
-    from amaranth.hdl import Array, Module
+    from amaranth.hdl import Array, Const, Module, Signal, Value
     from amaranth.lib import wiring
     from amaranth.lib.wiring import In, Out
 
     class SummaryShell(wiring.Component):
         """``top`` with its summary stream read out as 32-bit words: ``sum_valid``,
-        ``sum_ready``, ``sum_sel`` (word index) and ``sum_word``."""
+        ``sum_ready``, ``sum_sel`` (word index) and ``sum_word`` (that word, two clocks after
+        ``sum_sel``)."""
 
         def __init__(self, top):
             self._top = top
-            self._words = (top.summary.payload.shape().size + 31) // 32
+            self._words = (len(Value.cast(top.summary.payload)) + 31) // 32
             sig = top.signature.members
             super().__init__({
                 "i": sig["i"], "o": sig["o"],
@@ -45,11 +46,21 @@ def _shell_class():
             m.submodules.top = top = self._top
             wiring.connect(m, wiring.flipped(self.i), top.i)
             wiring.connect(m, top.o, wiring.flipped(self.o))
-            flat = top.summary.payload.as_value()
-            words = Array(flat[32 * k:32 * (k + 1)] for k in range(self._words))
+            flat = Value.cast(top.summary.payload)
+            n_groups = (self._words + 7) // 8
+            words = [flat[32 * k:32 * (k + 1)] for k in range(self._words)]
+            words += [Const(0, 32)] * (8 * n_groups - self._words)
+            # registered and split in two levels (groups of 8 words, then the group): a
+            # combinational word select from pins across ~2000 summary bits did not route
+            sel = Signal.like(self.sum_sel)
+            sel2 = Signal.like(self.sum_sel)
+            groups = [Signal(32, name=f"sum_group{g}") for g in range(n_groups)]
+            m.d.sync += [sel.eq(self.sum_sel), sel2.eq(sel)]
+            for g in range(n_groups):
+                m.d.sync += groups[g].eq(Array(words[8 * g:8 * g + 8])[sel[:3]])
+            m.d.sync += self.sum_word.eq(Array(groups)[sel2[3:]])
             m.d.comb += [self.sum_valid.eq(top.summary.valid),
-                         top.summary.ready.eq(self.sum_ready),
-                         self.sum_word.eq(words[self.sum_sel])]
+                         top.summary.ready.eq(self.sum_ready)]
             return m
 
     return SummaryShell
