@@ -1,7 +1,7 @@
 """Synthesis and place-and-route of a top for an ECP5 device with YoWASP Yosys + nextpnr.
 
 The design's ports are left to nextpnr to place; the figures are those of the core. A top whose
-ports outnumber the package's pins (the body-part top's summary is some 330 bits) is wrapped in
+ports outnumber the package's pins (the body-part top's summary is some 2000 bits) is wrapped in
 :class:`SummaryShell`, which reads the summary out 32 bits at a time through a word select:
 every summary bit still reaches a pin, so nothing is optimised away.
 """
