@@ -11,7 +11,8 @@ from golden.params import PcnnParams
 __all__ = ["depth_in_layout", "pcnn_word_layout", "pcnn_out_layout", "pcnn_summary_layout",
            "ramp_layout", "field_offsets", "detect_out_layout", "diff_count_layout",
            "detect_summary_layout", "parts_out_layout", "part_label_layout",
-           "parts_summary_layout", "parts_top_summary_layout", "keypoint_summary_layout"]
+           "parts_summary_layout", "parts_top_summary_layout", "keypoint_summary_layout",
+           "chip_summary_layout"]
 
 
 #: One depth pixel of the input stream, raster order; ``first`` on pixel 0, ``last`` on the final.
@@ -147,4 +148,14 @@ def keypoint_summary_layout(params: PcnnParams):
     fields = {}
     for prefix, bits in (("kw", wb), ("ku", mb), ("kv", mb), ("ks", mb)):
         fields.update({f"{prefix}_{name}": bits for name in PART_NAMES})
+    return data.StructLayout(fields)
+
+
+def chip_summary_layout(dp, params: PcnnParams):
+    """Per-frame summary of the whole chip (``hw/top.py``): the body-part top's summary, the
+    frame counter (frames since reset, wrapping) and the error flags (``golden.chip.FLAGS``,
+    bit 0 first)."""
+    from golden.chip import FLAG_BITS, FRAME_BITS
+    fields = {name: f.shape for name, f in parts_top_summary_layout(dp, params)}
+    fields.update({"frame": FRAME_BITS, "flags": FLAG_BITS})
     return data.StructLayout(fields)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
 from .layouts import (
+    chip_summary_layout,
     detect_out_layout,
     detect_summary_layout,
     parts_out_layout,
@@ -49,6 +50,11 @@ class _Parts(Top):
         return parts_out_layout(params), parts_top_summary_layout(dp, params)
 
 
+class _Chip(Top):
+    def layouts(self, params, dp):
+        return parts_out_layout(params), chip_summary_layout(dp, params)
+
+
 def _pcnn(params, dp, tables):
     from .pcnn import PcnnEngine
     return PcnnEngine(params)
@@ -69,15 +75,24 @@ def _parts(params, dp, tables):
     return PartsTop(default_tables(params) if tables is None else tables, params, dp)
 
 
+def _chip(params, dp, tables):
+    from golden.chip import ChipConfig
+
+    from .top import PcnnPose
+    return PcnnPose(ChipConfig(params, dp, tables))
+
+
 def default_tables(params: PcnnParams = DEFAULT):
     """The shipped model's tables for the SR4000's nominal focal lengths at this frame size."""
-    from golden.features import nominal_focal
-    from golden.tree import Model
-    return Model.load().tables(*nominal_focal(params), params)
+    from golden.chip import ChipConfig
+    return ChipConfig(params).resolved().tables
 
 
 #: name -> Top
 TOPS = {
+    "top": _Chip(_chip, "the whole chip: the body-part top + frame counter and error flags "
+                 "(hw/top.py): depth stream -> (T, segment id, person bit, part, weight) + "
+                 "summary"),
     "pcnn": _Pcnn(_pcnn, "PCNN segmentation engine: depth stream -> (T, segment id) + summary"),
     "detect": _Detect(_detect, "floor gate + temporal difference + PCNN + person selection: "
                       "depth stream -> (T, segment id, person bit) + summary"),

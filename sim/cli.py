@@ -114,7 +114,8 @@ def cmd_sim(args):
     if unknown:
         raise UsageError(f"stage(s) not built yet: {', '.join(unknown)} (available: "
                          f"{', '.join(known)})")
-    top = "parts" if "parts" in stages else "detect" if "detect" in stages else "pcnn"
+    # the whole pipeline is the chip (hw/top.py): the body-part top + frame counter and flags
+    top = "top" if "parts" in stages else "detect" if "detect" in stages else "pcnn"
     if args.frames < 1:
         raise UsageError("--frames must be >= 1")
     trace = None
@@ -125,7 +126,7 @@ def cmd_sim(args):
     if not 0 <= args.in_gap < 1 or not 0 <= args.out_stall < 1:
         raise UsageError("--in-gap and --out-stall are probabilities in [0, 1)")
     # the model before the frames: a bad --model fails before the demo clip is rendered
-    model = _load_model(args.model) if top == "parts" else None
+    model = _load_model(args.model) if top == "top" else None
     frames, source, clip = _load_frames(args, params)
     print(f"frames: {len(frames)} from {source}")
     dp = DETECT_DEFAULT
@@ -135,7 +136,7 @@ def cmd_sim(args):
         print("floor gate: " + ("on, from the clip's camera mounting" if dp.floor else
                                 "off (no camera mounting recorded)"))
     tables = None
-    if top == "parts":
+    if top == "top":
         fx, fy = _focal(clip, params)
         tables = model.tables(fx, fy, params)
         print(f"body-part tree: {args.model or 'the shipped model'} ({model.n_layers} layers), "
@@ -150,7 +151,7 @@ def cmd_sim(args):
     if args.waves:
         print(f"waves: {args.waves}")
     res = rep.to_json()
-    pose = _sim_pose(rep, clip, params) if top == "parts" else None
+    pose = _sim_pose(rep, clip, params) if top == "top" else None
     if pose is not None:
         res["pose"] = pose["json"]
     _write_json(args.json, res)
@@ -162,14 +163,14 @@ def cmd_sim(args):
                    labels_rgb(f.hw["seg"], background=params.no_segment)]
             if top != "pcnn":
                 row.append(mask_over(frames[f.index], f.hw["person"].astype(bool)))
-            if top == "parts":
+            if top == "top":
                 row.append(parts_rgb(f.hw["part"]))
                 n = rep.frames.index(f)
                 row.append(skeleton_over(frames[f.index], pose["uv"][n], pose["present"][n],
                                          pose["posture"][n]))
             save_row(row, out / f"frame{f.index:03d}_{top}.png")
         what = "depth | segments" + (" | person mask" if top != "pcnn" else "") + (
-            " | body parts | key points and posture" if top == "parts" else "")
+            " | body parts | key points and posture" if top == "top" else "")
         print(f"images: {out}/frameNNN_{top}.png ({what})")
     return 0 if rep.mismatches == 0 else 1
 
@@ -252,6 +253,32 @@ def cmd_synth(args):
           f"{r['report_dir']}")
     _write_json(args.json, r)
     return 0
+
+
+def cmd_bitstream(args):
+    from golden.chip import ChipConfig
+    from hw.bitstream import BOARDS, build_bitstream
+    from hw.board import CLOCK_HZ
+    if args.board not in BOARDS:
+        raise UsageError(f"unknown board {args.board!r}; choose from {', '.join(BOARDS)}")
+    if args.baud < 1 or CLOCK_HZ % args.baud or CLOCK_HZ // args.baud < 4:
+        raise UsageError(f"--baud must divide the board's {CLOCK_HZ} Hz clock into >= 4 clocks "
+                         f"per bit (e.g. 1000000, 500000, 250000)")
+    params = _params(args)
+    tables = None
+    if args.model is not None:
+        from golden.features import nominal_focal
+        tables = _load_model(args.model).tables(*nominal_focal(params), params)
+    cfg = ChipConfig(params, nominal_detect_params(params), tables)
+    r = build_bitstream(args.board, args.out, cfg, baud=args.baud, seed=args.seed)
+    print(f"{r['bitstream']}: {r['luts']} LUTs, {r['ffs']} FFs, {r['brams']} of "
+          f"{r['brams_total']} BRAMs, {r['dsps']} DSPs; Fmax {r['fmax_mhz']} MHz (clock "
+          f"{r['clock_mhz']:g} MHz: timing {'met' if r['timing_met'] else 'NOT met'}); "
+          f"{r['seconds']} s")
+    print(f"serial link: {r['baud']} baud 8N1 on the FTDI port (protocol: hw/board.py); "
+          f"load with: openFPGALoader -b ulx3s {r['bitstream']}")
+    _write_json(args.json, r)
+    return 0 if r["timing_met"] else 1
 
 
 def _detect_overrides(pairs):
@@ -513,6 +540,18 @@ def build_parser():
     _geometry(p)
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("bitstream", help="build a bitstream of the whole chip behind a serial "
+                       "port for a board (amaranth-boards + YoWASP)")
+    p.add_argument("--board", default="ulx3s-85f", help="ulx3s-85f (default), ulx3s-45f, ...")
+    p.add_argument("--out", required=True, help="build folder (the .bit, reports, "
+                   "bitstream.json)")
+    p.add_argument("--baud", type=int, default=1_000_000, help="serial rate (default 1000000)")
+    p.add_argument("--model", default=None, help="body-part tree model file (default: shipped)")
+    p.add_argument("--seed", type=int, default=1, help="nextpnr placement seed (default 1)")
+    _geometry(p)
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_bitstream)
 
     p = sub.add_parser("eval", help="measure accuracy on rendered clips with ground truth")
     p.add_argument("--task", required=True,

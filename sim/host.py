@@ -30,7 +30,8 @@ __all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "frame_
 
 SIMULATORS = ("verilator", "icarus", "amaranth")
 #: top -> the stages it contains, in pipeline order
-STAGES = {"pcnn": ("pcnn",), "detect": ("pcnn", "detect"), "parts": ("pcnn", "detect", "parts")}
+STAGES = {"pcnn": ("pcnn",), "detect": ("pcnn", "detect"), "parts": ("pcnn", "detect", "parts"),
+          "top": ("pcnn", "detect", "parts", "chip")}
 
 
 def beats_of(frames):
@@ -74,14 +75,15 @@ def split_results(out, sums, params):
 _FIELD_STAGE = {"part": "parts", "weight": "parts", "scale": "parts", "p_cycles": "parts",
                 "keypoints": "parts",
                 "t": "pcnn", "seg": "pcnn", "s": "pcnn", "sweeps": "pcnn", "converged": "pcnn",
-                "cycles": "pcnn", "framing": "pcnn"}
+                "cycles": "pcnn", "framing": "pcnn", "flags": "chip", "frame": "chip"}
 
 
-def frame_mismatches(h, frame, ref, sel, params, parts=None, n_layers=None):
+def frame_mismatches(h, frame, ref, sel, params, parts=None, n_layers=None, index=None):
     """``{field: differing values}`` of one result frame ``h`` (from :func:`split_results`)
     against golden: ``frame`` as ``golden.pcnn.split_stream`` cut it, ``ref`` its PCNN result,
     ``sel`` its detection result (None for the PCNN top), ``parts`` its body-part result
-    (``golden.tree.PartsResult`` of an ``n_layers`` tree; the body-part top only). All zero
+    (``golden.tree.PartsResult`` of an ``n_layers`` tree; the body-part top and the chip),
+    ``index`` the frame's number since reset (the chip's counter). All zero
     means bit-exact; the host, the tests and the cocotb bench all judge with this one
     function."""
     mm = {
@@ -126,6 +128,10 @@ def frame_mismatches(h, frame, ref, sel, params, parts=None, n_layers=None):
                 int(h[f"{prefix}_{name}"] != getattr(ks, attr)[j])
                 for j, name in enumerate(PART_NAMES)
                 for prefix, attr in (("kw", "w"), ("ku", "wu"), ("kv", "wv"), ("ks", "ws")))
+    if "flags" in h:
+        from golden.chip import FRAME_BITS, frame_flags
+        mm["flags"] = int(h["flags"] != frame_flags(frame, ref, sel, params))
+        mm["frame"] = int(h["frame"] != index % (1 << FRAME_BITS))
     return mm
 
 
@@ -205,7 +211,8 @@ class Report:
         j = self.to_json()
         p = self.params
         stages = self.stages
-        head = "  ".join(f"{s + ' cyc':>10}" for s in stages)
+        timed = [s for s in stages if s != "chip"]   # the chip's own logic adds no cycles
+        head = "  ".join(f"{s + ' cyc':>10}" for s in timed)
         lines = [
             f"pcnnpose sim: {j['frames']} frame(s) of {p.width}x{p.height} through "
             f"{self.simulator} ({', '.join(stages)}), compared with the golden model",
@@ -215,7 +222,7 @@ class Report:
         ]
         for f in self.frames:
             mm = ", ".join(f"{s}={v}" for s, v in f.mismatches.items())
-            cyc = "  ".join(f"{f.cycles[s]:>10}" for s in stages)
+            cyc = "  ".join(f"{f.cycles[s]:>10}" for s in timed)
             person = f"{f.hw['person'].sum():>6}  " if "detect" in stages else ""
             lines.append(f"{f.index:>5}  {f.sweeps:>6}  {'yes' if f.converged else 'NO':>4}  "
                          f"{cyc}  {f.cycles['total'] / p.pixels:>6.2f}  {f.stalls:>6}  "
@@ -243,7 +250,8 @@ class Host:
     ----------
     simulator : "verilator" | "icarus" | "amaranth"
     params : PcnnParams
-    top : "detect" (floor gate, temporal difference, PCNN, selection) or "pcnn"
+    top : "top" (the whole chip, ``hw/top.py``), "parts" (the same without the frame counter
+        and flags), "detect" (floor gate, temporal difference, PCNN, selection) or "pcnn"
     dp : DetectParams of the detection top (its floor table is a build constant)
     tables : golden.tree.Tables of the body-part top (default: the shipped model at the
         SR4000's nominal focal lengths; ``Model.tables(fx, fy)`` for a clip's camera)
@@ -262,7 +270,7 @@ class Host:
         self.params = params
         self.top = top
         self.dp = dp
-        if top == "parts" and tables is None:
+        if top in ("parts", "top") and tables is None:
             from hw.tops import default_tables
             tables = default_tables(params)
         self.tables = tables
@@ -290,13 +298,16 @@ class Host:
         hw = split_results(out, sums, p)
         t = time.time()
         partss = [None] * len(hw)
-        if self.top in ("detect", "parts"):
-            from golden.select import detect_stream, gate
+        if self.top in ("parts", "top"):
+            from golden.chip import ChipConfig, run_chip
+            chip = run_chip(depth, first, last, ChipConfig(p, self.dp, self.tables))
+            cut = [c.frame for c in chip]
+            refs = [c.pcnn for c in chip]
+            sels = [c.sel for c in chip]
+            partss = [c.parts for c in chip]
+        elif self.top == "detect":
+            from golden.select import detect_stream
             cut, refs, sels = detect_stream(depth, first, last, p, self.dp)
-            if self.top == "parts":
-                from golden.tree import classify
-                partss = [classify(gate(f.depth, self.dp), s.mask, self.tables, p)
-                          for f, s in zip(cut, sels)]
         else:
             cut = pcnn.split_stream(depth, first, last, p)
             refs = [pcnn.ref_pcnn(f.depth, p) for f in cut]
@@ -306,7 +317,7 @@ class Host:
         n_layers = self.tables.n_layers if self.tables is not None else None
         for k, (h, f, r, sel, prt) in enumerate(zip(hw, cut, refs, sels, partss)):
             mism = dict.fromkeys(STAGES[self.top], 0)
-            for name, n in frame_mismatches(h, f, r, sel, p, prt, n_layers).items():
+            for name, n in frame_mismatches(h, f, r, sel, p, prt, n_layers, k).items():
                 mism[_FIELD_STAGE.get(name, "detect")] += n
             busy = h["cycles"] - h["stalls"]
             cycles = {"pcnn": busy}

@@ -26,8 +26,9 @@ def test_sim_writes_the_json_fields(tmp_path, capsys):
         assert key in j
     assert j["frames"] == 2 and j["mismatches"] == 0 and j["simulator"] == "verilator"
     assert set(j["cycles_per_frame"]) == {"pcnn", "detect", "parts", "total"}
-    assert j["stages"] == ["pcnn", "detect", "parts"] and j["mismatches_by_stage"]["parts"] == 0
-    assert len(list(img.glob("*_parts.png"))) == 2
+    assert j["stages"] == ["pcnn", "detect", "parts", "chip"]
+    assert j["mismatches_by_stage"]["parts"] == 0 and j["mismatches_by_stage"]["chip"] == 0
+    assert len(list(img.glob("*_top.png"))) == 2
     text = capsys.readouterr().out
     assert "RESULT: bit-exact" in text and "fall alarm:" in text
     # key points and posture per frame, from the hardware's key-point sums
