@@ -82,6 +82,9 @@ class TempDiff(wiring.Component):
     at address ``parity * pixels + index``; after a frame's last pixel it stalls its input for
     ``flush_cycles`` advances to finish the map, then publishes the frame's ``counts[parity]``
     and flips ``parity``. The first frame after reset has no previous frame: its E is empty.
+    At most two published frames wait for the selection (one per parity): a third frame does
+    not start until ``release`` says the oldest was used (a short frame is padded here without
+    the engine, so without this it could overwrite a parity the selection still reads).
 
     Members
     -------
@@ -94,6 +97,8 @@ class TempDiff(wiring.Component):
         Writes of the E map (no backpressure: a memory's write port).
     counts : Out(ArrayLayout(diff_count_layout, 2))
         ``near``/``far`` E pixel counts of the last frame of each parity.
+    release : In(1)
+        A pulse from the selection: it is done with its oldest frame's E map and counts.
     """
 
     def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT):
@@ -104,6 +109,7 @@ class TempDiff(wiring.Component):
             "o": Out(stream.Signature(depth_in_layout)),
             "e_en": Out(1), "e_addr": Out(range(2 * P)), "e_near": Out(1), "e_gone": Out(1),
             "counts": Out(data.ArrayLayout(diff_count_layout, 2)),
+            "release": In(1),
         })
 
     def elaborate(self, platform):
@@ -133,7 +139,13 @@ class TempDiff(wiring.Component):
         n_near = Signal(16)
         n_far = Signal(16)
 
-        taking = (state == WAIT) | (state == IN)
+        inflight = Signal(range(3))      # frames published and not yet released
+        full = inflight == 2
+        with m.If((state == END) & ~self.release):
+            m.d.sync += inflight.eq(inflight + 1)
+        with m.Elif((state != END) & self.release):
+            m.d.sync += inflight.eq(inflight - 1)
+        taking = ((state == WAIT) & ~full) | (state == IN)
         # The input beat waits in a register (a one-beat slice that keeps the full rate): the
         # pipeline advance then comes from registers only, never from the input handshake.
         r_valid = Signal()
@@ -201,9 +213,10 @@ class TempDiff(wiring.Component):
                             m.d.sync += [self.counts[k].near.eq(n_near),
                                          self.counts[k].far.eq(n_far)]
             with m.Case(PEND):
-                m.d.comb += [adv.eq(1), start.eq(1), a_depth.eq(pend_depth)]
-                m.d.sync += [pend.eq(0),
-                             state.eq(Mux(pend_last, PAD if P > 1 else FLUSH, IN))]
+                with m.If(~full):
+                    m.d.comb += [adv.eq(1), start.eq(1), a_depth.eq(pend_depth)]
+                    m.d.sync += [pend.eq(0),
+                                 state.eq(Mux(pend_last, PAD if P > 1 else FLUSH, IN))]
 
         a_j = Mux(start, 0, pos)
         a_x = Mux(start, 0, px)
@@ -352,6 +365,8 @@ class Select(wiring.Component):
     pcnn_summary : In(stream.Signature(pcnn_summary_layout))
     e_en, e_addr, e_near, e_gone, counts : In
         From :class:`TempDiff`.
+    release : Out(1)
+        To :class:`TempDiff`: a pulse when a frame's E map and counts have been used.
     o : Out(stream.Signature(detect_out_layout(params)))
     summary : Out(stream.Signature(detect_summary_layout(dp)))
     """
@@ -368,6 +383,7 @@ class Select(wiring.Component):
             "pcnn_summary": In(stream.Signature(pcnn_summary_layout)),
             "e_en": In(1), "e_addr": In(range(2 * P)), "e_near": In(1), "e_gone": In(1),
             "counts": In(data.ArrayLayout(diff_count_layout, 2)),
+            "release": Out(1),
             "o": Out(stream.Signature(detect_out_layout(params))),
             "summary": Out(stream.Signature(detect_summary_layout(dp))),
         }
@@ -611,6 +627,7 @@ class Select(wiring.Component):
                 with m.If(out_valid & out_ready & out.last & ~final):
                     m.d.sync += [epass.eq(1), ei.eq(0), ev.eq(0), out_valid.eq(0)]
                 with m.If(out_valid & out_ready & out.last & final):
+                    m.d.comb += self.release.eq(1)
                     m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1),
                                  epass.eq(0)]
                     cnt = self.counts[parity]
@@ -674,5 +691,5 @@ class Detector(wiring.Component):
             wiring.connect(m, sel.tap, wiring.flipped(self.tap))
         m.d.comb += [sel.e_en.eq(diff.e_en), sel.e_addr.eq(diff.e_addr),
                      sel.e_near.eq(diff.e_near), sel.e_gone.eq(diff.e_gone),
-                     sel.counts.eq(diff.counts)]
+                     sel.counts.eq(diff.counts), diff.release.eq(sel.release)]
         return m

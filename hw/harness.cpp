@@ -5,6 +5,13 @@
 //
 //   harness IN OUT SUM --frames N [--in-gap P] [--out-stall P] [--sum-stall P] [--seed S]
 //           [--max-cycles C] [--trace FST --trace-from CYCLE --trace-to CYCLE]
+//           [--trace-frame K --first-bit B] [--reset-at BEAT,BEAT,...] [--idle-stop C]
+//
+// --trace-frame K dumps from the cycle frame K's first beat (bit B of the input word set) is
+// taken until frame K's summary is out. --reset-at asserts the reset for 2 cycles before the
+// input beat of each index is offered (the counts of results out before each reset are in the
+// JSON, "resets"). --idle-stop C ends the run once every beat is in and no output moved for C
+// cycles (a soak run with resets does not know how many frames will come out).
 //
 // IN: little-endian uint32 payload words, one per beat. OUT: uint64 payload per result beat.
 // SUM: SUM_WORDS uint32 words per summary. Prints one line of JSON with the cycle counts.
@@ -15,6 +22,8 @@
 #include <memory>
 #include <string>
 #include <vector>
+
+#include <sys/resource.h>
 
 #include "Vtop.h"
 #include "verilated.h"
@@ -82,6 +91,10 @@ int main(int argc, char** argv) {
     uint64_t max_cycles = 1ull << 40;
     const char* trace = nullptr;
     uint64_t trace_from = 0, trace_to = ~0ull;
+    long trace_frame = -1;
+    int first_bit = -1;
+    std::vector<uint64_t> reset_at;
+    uint64_t idle_stop = 0;
     for (int k = 4; k < argc; k++) {
         std::string a = argv[k];
         auto val = [&]() -> const char* {
@@ -97,9 +110,28 @@ int main(int argc, char** argv) {
         else if (a == "--trace") trace = val();
         else if (a == "--trace-from") trace_from = std::strtoull(val(), nullptr, 10);
         else if (a == "--trace-to") trace_to = std::strtoull(val(), nullptr, 10);
+        else if (a == "--trace-frame") trace_frame = std::atol(val());
+        else if (a == "--first-bit") first_bit = std::atoi(val());
+        else if (a == "--idle-stop") idle_stop = std::strtoull(val(), nullptr, 10);
+        else if (a == "--reset-at") {
+            std::string list = val();
+            size_t at = 0;
+            while (at < list.size()) {
+                size_t comma = list.find(',', at);
+                if (comma == std::string::npos) comma = list.size();
+                reset_at.push_back(std::strtoull(list.substr(at, comma - at).c_str(), nullptr, 10));
+                at = comma + 1;
+            }
+        }
         else die("unknown option " + a);
     }
     if (frames < 0) die("--frames is required");
+    if (trace_frame >= 0) {
+        if (first_bit < 0) die("--trace-frame needs --first-bit");
+        trace_from = ~0ull;
+    }
+    for (size_t k = 1; k < reset_at.size(); k++)
+        if (reset_at[k] < reset_at[k - 1]) die("--reset-at must be sorted");
 
     std::vector<uint32_t> beats;
     {
@@ -148,7 +180,31 @@ int main(int argc, char** argv) {
     long got = 0;
     uint64_t cycle = 0;
     bool present = false;   // an input beat is being offered
+    long firsts = 0;        // beats with `first` taken
+    size_t next_reset = 0;
+    uint64_t quiet = 0;     // cycles since an output moved
+    std::string resets;
     while (got < frames && cycle < max_cycles) {
+        if (!present && next_reset < reset_at.size() && pos == reset_at[next_reset]) {
+            // a reset in the middle of the stream: what is in flight is lost
+            char buf[64];
+            std::snprintf(buf, sizeof buf, "%s[%zu, %ld]", resets.empty() ? "" : ", ",
+                          outs.size(), got);
+            resets += buf;
+            next_reset++;
+            top->I_VALID = 0;
+            top->O_READY = 0;
+            top->SUMMARY_READY = 0;
+            top->rst = 1;
+            for (int k = 0; k < 2; k++) {
+                top->clk = 1; top->eval();
+                top->clk = 0; top->eval();
+                cycle++;
+            }
+            top->rst = 0;
+            continue;
+        }
+        if (idle_stop && pos == beats.size() && quiet >= idle_stop) break;
         // Drive this cycle's inputs (offer a beat, or a gap), then sample on the rising edge.
         if (!present && pos < beats.size() && !(in_gap > 0 && r_in.next() < in_gap)) {
             present = true;
@@ -168,6 +224,11 @@ int main(int argc, char** argv) {
             get_words(top->SUMMARY_PAYLOAD, sw, SW);
             sums.insert(sums.end(), sw, sw + SW);
             got++;
+            if (trace_frame >= 0 && got == trace_frame + 1) trace_to = cycle;
+        }
+        quiet = (o_fire || s_fire || in_fire) ? 0 : quiet + 1;
+        if (in_fire && trace_frame >= 0 && ((beats[pos] >> first_bit) & 1)) {
+            if (firsts++ == trace_frame) trace_from = cycle;
         }
         top->clk = 1;
         top->eval();
@@ -198,9 +259,12 @@ int main(int argc, char** argv) {
     if (!fs) die(std::string("cannot write ") + sum_path);
     std::fwrite(sums.data(), 4, sums.size(), fs);
     std::fclose(fs);
+    bool timeout = got < frames && !(idle_stop && pos == beats.size() && quiet >= idle_stop);
+    struct rusage ru;
+    getrusage(RUSAGE_SELF, &ru);
     std::printf("{\"cycles\": %llu, \"frames\": %ld, \"beats_in\": %zu, \"beats_out\": %zu, "
-                "\"timeout\": %s}\n",
-                (unsigned long long)cycle, got, pos, outs.size(),
-                got < frames ? "true" : "false");
-    return got < frames ? 3 : 0;
+                "\"resets\": [%s], \"max_rss_kb\": %ld, \"timeout\": %s}\n",
+                (unsigned long long)cycle, got, pos, outs.size(), resets.c_str(), ru.ru_maxrss,
+                timeout ? "true" : "false");
+    return timeout ? 3 : 0;
 }

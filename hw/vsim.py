@@ -141,12 +141,19 @@ class VerilatorSim:
         self.build_seconds = time.time() - t
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,
-            seed=0, max_cycles=None, trace_file=None):
+            seed=0, max_cycles=None, trace_file=None, trace_frame=None, reset_at=(),
+            idle_stop=None):
         """Stream beats (1-D arrays) until ``frames`` summaries came out.
 
         Returns ``(out, summaries, info)``: ``out`` a dict of result-pixel columns (the fields
         of the output layout), ``summaries`` a dict of summary columns, ``info`` the cycle count
         and wall time. Raises :class:`TimeoutError` when ``max_cycles`` runs out first.
+
+        ``trace_frame`` limits the waveform to frame K (from its first beat in to its summary
+        out). ``reset_at``: input beat indices before which the reset is asserted (2 cycles);
+        ``info["resets"]`` holds ``(result pixels, summaries)`` out before each. ``idle_stop``:
+        end the run (without a timeout) once every beat is in and nothing moved for that many
+        cycles.
         """
         p = self.params
         if max_cycles is None:
@@ -163,6 +170,13 @@ class VerilatorSim:
                 if not self.trace:
                     raise ToolError("this model was built without tracing (trace='fst'/'vcd')")
                 cmd += ["--trace", str(trace_file)]
+                if trace_frame is not None:
+                    cmd += ["--trace-frame", str(int(trace_frame)), "--first-bit",
+                            str(field_offsets(depth_in_layout)["first"][0])]
+            if len(reset_at):
+                cmd += ["--reset-at", ",".join(str(int(b)) for b in reset_at)]
+            if idle_stop is not None:
+                cmd += ["--idle-stop", str(int(idle_stop))]
             t = time.time()
             proc = subprocess.run(cmd, capture_output=True, text=True)
             wall = time.time() - t
@@ -170,6 +184,7 @@ class VerilatorSim:
                 raise ToolError(f"harness failed ({proc.returncode}): {proc.stderr.strip()}")
             info = json.loads(proc.stdout.strip().splitlines()[-1])
             info["seconds"] = wall
+            info["resets"] = [tuple(r) for r in info.get("resets", [])]
             if info["timeout"]:
                 raise TimeoutError(f"only {info['frames']} of {frames} frames came out in "
                                    f"{info['cycles']} cycles")

@@ -281,6 +281,45 @@ def cmd_bitstream(args):
     return 0 if r["timing_met"] else 1
 
 
+def cmd_soak(args):
+    from .soak import run_soak
+    params = _params(args)
+    if args.frames < 1 or args.chunk < 1:
+        raise UsageError("--frames and --chunk must be >= 1")
+    for name in ("in_gap", "out_stall", "bad", "resets"):
+        if not 0 <= getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} is a probability in [0, 1)")
+    scenes = None
+    if params.width == 176 and params.height == 144 and not args.standin:
+        from .dataset import load_clip
+        from .standin import standin_clip
+        demo = load_clip(demo_clip()).depth[:24]
+        scenes = list(demo) + list(standin_clip(8, params.width, params.height,
+                                                seed=args.seed + 1))
+        print(f"scenes: the demo clip's first {len(demo)} frames and 8 stand-in frames, cycled")
+    r = run_soak(args.frames, params=params, scenes=scenes, seed=args.seed, chunk=args.chunk,
+                 in_gap=args.in_gap, out_stall=args.out_stall, sum_stall=args.out_stall,
+                 bad=args.bad, resets=args.resets)
+    inj = ", ".join(f"{k} {v}" for k, v in r["injected"].items())
+    print(f"soak: {r['frames_sent']} frames of {r['width']}x{r['height']} ({inj}; "
+          f"{r['resets']} resets mid-frame), stalls in {args.in_gap} / out {args.out_stall}")
+    print(f"  {r['frames_checked']} frames compared with golden: {r['mismatches']} mismatches "
+          f"({', '.join(f'{k} {v}' for k, v in r['mismatches_by_stage'].items())}); "
+          f"{r['flags_seen']} with error flags, all as golden says")
+    print(f"  {r['frames_lost_at_reset']} frames lost in flight at resets (at most "
+          f"{r['max_lost_at_reset']} per reset); no hang")
+    hr = [c["harness_max_rss_mb"] for c in r["chunks"]]
+    print(f"  memory: harness peak {min(hr)}-{max(hr)} MB per {args.chunk}-frame chunk "
+          f"({'stable' if r['memory_stable'] else 'NOT stable'}), host grew "
+          f"{r['host_rss_growth_mb']} MB; {r['cycles']} cycles in {r['seconds']} s")
+    for f in r["failures"]:
+        print(f"  MISMATCH chunk {f['chunk']} segment {f['segment']} frame {f['frame']}: "
+              f"{f['fields']}")
+    print("RESULT: " + ("passed" if r["passed"] else "FAILED"))
+    _write_json(args.json, r)
+    return 0 if r["passed"] else 1
+
+
 def _detect_overrides(pairs):
     """``--set NAME=VALUE`` pairs -> DetectParams fields with the field's type."""
     from dataclasses import fields
@@ -552,6 +591,25 @@ def build_parser():
     _geometry(p)
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_bitstream)
+
+    p = sub.add_parser("soak", help="a long co-simulation of the whole chip with stalls, "
+                       "malformed frames and resets mid-frame, checked against golden")
+    p.add_argument("--frames", type=int, default=1000, help="frames to send (default 1000)")
+    p.add_argument("--chunk", type=int, default=250, help="frames per simulator run "
+                   "(default 250; memory is compared across chunks)")
+    p.add_argument("--bad", type=float, default=0.08, help="probability of a malformed frame "
+                   "(default 0.08)")
+    p.add_argument("--resets", type=float, default=0.03, help="probability of a reset inside "
+                   "a frame (default 0.03)")
+    p.add_argument("--in-gap", type=float, default=0.2)
+    p.add_argument("--out-stall", type=float, default=0.3, help="output and summary "
+                   "backpressure probability (default 0.3)")
+    p.add_argument("--standin", action="store_true", help="stand-in scenes only (default at "
+                   "176x144: the demo clip and stand-in frames)")
+    p.add_argument("--seed", type=int, default=0)
+    _geometry(p)
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_soak)
 
     p = sub.add_parser("eval", help="measure accuracy on rendered clips with ground truth")
     p.add_argument("--task", required=True,

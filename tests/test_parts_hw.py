@@ -4,7 +4,7 @@ golden, bit for bit: every pixel's part and weight, the scale, the cycle count."
 import numpy as np
 import pytest
 from amaranth.sim import Simulator
-from scenes import mover_frames, random_frames
+from scenes import framed_beats, mover_frames, random_frames
 from test_detect_hw import DP, P24
 from test_parts_golden import random_model
 
@@ -129,3 +129,24 @@ def test_parts_checks_its_tables():
     p = Parts(tables, P24)
     p._MustUse__silence = True          # built only to read its step count
     assert p.steps == 6
+
+
+def test_short_frame_does_not_overwrite_counts_in_use():
+    """Short frames right behind full ones, the selection slowed by its second pass and output
+    backpressure: the temporal difference pads a short frame without the engine, so it could
+    finish two frames ahead of the selection and overwrite the counts the selection was still
+    using (found by the soak run, ``pcnnpose soak``; fixed with ``release``)."""
+    p = P24
+    good = mover_frames(12, 24, 8, 4)
+    n = p.pixels
+    spec = []
+    for k in range(8):
+        spec += [(good[k], n, n - 1), (good[(k + 5) % 8], 3, None)]   # cut by a new `first`
+    spec.append((good[0], n, n - 1))
+    d, f, l = framed_beats(spec)
+    tables = random_model(2, np.random.default_rng(2)).tables(*nominal_focal(p), p)
+    want = detect_stream(d, f, l, p, DP)
+    sim = VerilatorSim("parts", p, dp=DP, tables=tables, log=None)
+    out, sums, _ = sim.run(d, f, l, len(want[0]), out_stall=0.6, seed=3)
+    assert sum(s.n_near + s.n_far for s in want[2]) > 0
+    assert check(split_results(out, sums, p), d, f, l, p, DP, tables) > 0
