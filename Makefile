@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 # Forwarded to `pcnnpose sim`, e.g. make sim ARGS="--frames 8 --images out/img"
 ARGS   ?=
 
-.PHONY: all sim test test-fast verilog synth bench lint venv clean
+.PHONY: all sim test test-fast verilog synth bitstream soak bench lint venv clean
 
 all: test
 
@@ -35,8 +35,15 @@ verilog: $(STAMP)
 synth: $(STAMP)
 	$(BIN)/pcnnpose synth --top pcnn --json build/synth-pcnn.json $(ARGS)
 
+# The whole chip behind the FTDI serial port of a ULX3S-85F (docs/chip.md): build/bitstream/pcnnpose.bit
+bitstream: $(STAMP)
+	$(BIN)/pcnnpose bitstream --out build/bitstream --json build/bitstream.json $(ARGS)
+
+soak: $(STAMP)
+	$(BIN)/pcnnpose soak --json build/soak.json $(ARGS)
+
 bench: $(STAMP)
-	$(BIN)/pcnnpose bench --json build/bench.json $(ARGS)
+	$(BIN)/pcnnpose bench --json build/bench.json --markdown build/bench.md $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check hw golden sim tests

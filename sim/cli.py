@@ -119,6 +119,12 @@ def cmd_sim(args):
     if args.frames < 1:
         raise UsageError("--frames must be >= 1")
     trace = None
+    if args.waves_frame is not None:
+        if args.waves is None or args.simulator != "verilator":
+            raise UsageError("--waves-frame needs --waves FILE and the verilator simulator")
+        if not 0 <= args.waves_frame < args.frames:
+            raise UsageError(f"--waves-frame must be one of the {args.frames} frames (0.."
+                             f"{args.frames - 1})")
     if args.waves is not None:
         trace = "vcd" if str(args.waves).endswith(".vcd") else "fst"
         if args.simulator != "verilator" and trace != "vcd":
@@ -144,12 +150,13 @@ def cmd_sim(args):
     try:
         host = Host(args.simulator, params, top=top, dp=dp, trace=trace, tables=tables)
         rep = host.run(frames, in_gap=args.in_gap, out_stall=args.out_stall, seed=args.seed,
-                       waves=args.waves)
+                       waves=args.waves, waves_frame=args.waves_frame)
     except FrameError as e:
         raise UsageError(str(e)) from None
     print(rep.text())
     if args.waves:
-        print(f"waves: {args.waves}")
+        what = "" if args.waves_frame is None else f" (frame {args.waves_frame} only)"
+        print(f"waves: {args.waves}{what}")
     res = rep.to_json()
     pose = _sim_pose(rep, clip, params) if top == "top" else None
     if pose is not None:
@@ -521,9 +528,18 @@ def cmd_eval(args):
 
 
 def cmd_bench(args):
-    from .bench import run_bench
-    res = run_bench(frames=args.frames, log=print)
+    from .bench import markdown, run_bench
+    if args.train_data is not None and not Path(args.train_data).is_dir():
+        raise UsageError(f"--train-data {args.train_data}: no such folder")
+    res = run_bench(frames=args.frames, log=print, synth_json=args.synth_json,
+                    train_data=args.train_data)
+    table = markdown(res)
+    print("\n" + table)
     _write_json(args.json, res)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(table)
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -559,6 +575,8 @@ def build_parser():
                    "person mask here")
     p.add_argument("--waves", default=None, help="dump a waveform of the run: FILE.fst (Verilator) "
                    "or FILE.vcd (Verilator or Amaranth)")
+    p.add_argument("--waves-frame", type=int, default=None, help="with --waves: only this "
+                   "frame, from its first pixel in to its summary out (Verilator)")
     p.add_argument("--in-gap", type=float, default=0.0, help="probability of an input gap "
                    "per cycle (default 0)")
     p.add_argument("--out-stall", type=float, default=0.0, help="probability of output "
@@ -660,8 +678,14 @@ def build_parser():
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("bench", help="measure golden, co-simulation and renderer speed")
+    p = sub.add_parser("bench", help="the performance report: cycles per stage, fps at Fmax, "
+                       "resources, co-simulation, golden, renderer and training speed")
     p.add_argument("--frames", type=int, default=8, help="frames per measurement (default 8)")
+    p.add_argument("--synth-json", default="build/synth-top.json", help="resources from this "
+                   "`pcnnpose synth --top top --json` result (default build/synth-top.json)")
+    p.add_argument("--train-data", default=None, help="also time training the part tree on "
+                   "this rendered dataset's training split (e.g. build/paper)")
+    p.add_argument("--markdown", default=None, help="write the performance table here")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_bench)
 

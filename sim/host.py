@@ -181,8 +181,19 @@ class Report:
         drain included)."""
         return self.sim_cycles / len(self.frames) if self.frames else 0
 
+    @property
+    def fmax_mhz(self):
+        """The recorded Fmax of this top (``hw.synth.MEASURED_FMAX_MHZ``), at the frame size it
+        was measured at (176x144); None otherwise."""
+        from hw.synth import MEASURED_FMAX_MHZ
+        if (self.params.width, self.params.height) != (176, 144):
+            return None
+        return MEASURED_FMAX_MHZ.get(self.top)
+
     def to_json(self):
         n = len(self.frames)
+        fmax = self.fmax_mhz
+        worst = self.cycles_per_frame["total"] if self.frames else 0
         return {
             "top": self.top,
             "stages": list(self.stages),
@@ -194,6 +205,10 @@ class Report:
                                  for k, v in self.cycles_per_frame.items()},
             "interval_cycles": round(self.interval_cycles, 1),
             "interval_cycles_per_pixel": round(self.interval_cycles / self.params.pixels, 3),
+            "fmax_mhz": fmax,
+            "fps_at_fmax": (round(fmax * 1e6 / self.interval_cycles, 1)
+                            if fmax and self.interval_cycles else None),
+            "fps_at_fmax_worst_frame": round(fmax * 1e6 / worst, 1) if fmax and worst else None,
             "sweeps": [f.sweeps for f in self.frames],
             "converged": [f.converged for f in self.frames],
             "simulator": self.simulator,
@@ -235,6 +250,10 @@ class Report:
             f"{j['cycles_per_frame']['total']} = {j['cycles_per_pixel']['total']} cycles/pixel",
             f"sustained interval over the run (every stage overlapped, drain included): "
             f"{j['interval_cycles']} cycles/frame = {j['interval_cycles_per_pixel']} cycles/pixel",
+            (f"at the synthesised Fmax of {j['fmax_mhz']} MHz (pcnnpose synth --top {self.top}): "
+             f"{j['fps_at_fmax']} frames/s sustained, {j['fps_at_fmax_worst_frame']} at the "
+             f"slowest frame" if j["fmax_mhz"] else
+             "frames/s at Fmax: no Fmax recorded for this top and frame size"),
             f"simulation: {j['sim_seconds']} s for {j['frames']} frame(s) = "
             f"{j['sim_frames_per_s']} frames/s ({j['sim_cycles_per_s']} cycles/s); "
             f"golden {j['golden_seconds']} s",
@@ -284,7 +303,9 @@ class Host:
             from .pysim import AmaranthSim
             self.backend = AmaranthSim(top, params, dp=dp, tables=tables)
 
-    def run(self, frames, *, in_gap=0.0, out_stall=0.0, seed=0, waves=None):
+    def run(self, frames, *, in_gap=0.0, out_stall=0.0, seed=0, waves=None, waves_frame=None):
+        """Stream ``frames`` through the simulator and compare; ``waves`` a waveform file
+        (FST or VCD), ``waves_frame`` limits it to that frame (Verilator)."""
         frames = [pcnn.check_depth(np.asarray(f), self.params) for f in frames]
         if not frames:
             raise ValueError("no frames to simulate")
@@ -293,6 +314,13 @@ class Host:
         kw = {}
         if waves is not None:
             kw = {"trace_file": waves} if self.simulator == "verilator" else {"vcd_file": waves}
+            if waves_frame is not None:
+                if self.simulator != "verilator":
+                    raise ValueError("a waveform of one frame needs the verilator simulator")
+                if not 0 <= waves_frame < len(frames):
+                    raise ValueError(f"waves_frame {waves_frame} is not one of the "
+                                     f"{len(frames)} frames")
+                kw["trace_frame"] = waves_frame
         out, sums, info = self.backend.run(depth, first, last, len(frames), in_gap=in_gap,
                                            out_stall=out_stall, seed=seed, **kw)
         hw = split_results(out, sums, p)

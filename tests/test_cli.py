@@ -171,13 +171,33 @@ def test_sim_waves(tmp_path, kind):
     assert waves.stat().st_size > 1000
 
 
+def _vcd_times(path):
+    return [int(line[1:]) for line in path.read_text().splitlines() if line.startswith("#")]
+
+
+def test_sim_waves_of_one_frame(tmp_path):
+    """--waves-frame K: the waveform spans frame K only (from its first pixel in to its
+    summary out), later than and shorter than the whole run's."""
+    whole, one = tmp_path / "all.vcd", tmp_path / "f2.vcd"
+    assert main(["sim", "--frames", "3", *SMALL, "--waves", str(whole)]) == 0
+    assert main(["sim", "--frames", "3", *SMALL, "--waves", str(one), "--waves-frame", "2"]) == 0
+    t_all, t_one = _vcd_times(whole), _vcd_times(one)
+    assert t_all[0] <= 2 and t_one[0] > 2 * 24 * 16
+    assert t_one[-1] <= t_all[-1] and len(t_one) < 0.8 * len(t_all)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["sim", "--clip", "/nonexistent/clip.npz"], "no such clip"),
+    (["sim", "--waves-frame", "1"], "needs --waves"),
+    (["sim", "--frames", "2", "--waves", "/tmp/w.vcd", "--waves-frame", "2"], "one of the 2"),
     (["sim", "--stages", "pcnn,detection"], "not built yet"),
     (["sim", "--frames", "0"], "--frames"),
     (["sim", "--simulator", "amaranth", "--waves", "/tmp/w.fst"], "writes VCD"),
     (["sim", "--out-stall", "1.5"], "probabilities"),
     (["synth", "--top", "nope"], "unknown top"),
+    (["bitstream", "--out", "/tmp/x", "--board", "arty"], "unknown board"),
+    (["bitstream", "--out", "/tmp/x", "--baud", "115200"], "--baud must divide"),
+    (["bench", "--train-data", "/nonexistent"], "no such folder"),
     (["synth", "--device", "XC7A35T"], "unknown device"),
     (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),
 ])
