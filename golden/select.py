@@ -171,10 +171,11 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
 
 def select_cycles(params=DEFAULT, passes=1):
     """Busy cycles of the hardware's selection stage per frame (``d_cycles - d_stalls``): one
-    pixel per cycle collected, 5 pipeline cycles and a 1-cycle hand-over of the PCNN summary,
-    then ``passes`` times one pixel per cycle emitted after a 6-cycle read pipeline (the body
-    part top emits each frame twice: once to build the part stage's table, once to output)."""
-    return params.pixels + 6 + passes * (params.pixels + 6)
+    pixel per cycle collected, 6 pipeline cycles (the segment table's read is registered
+    before its read-modify-write) and a 1-cycle hand-over of the PCNN summary, then ``passes``
+    times one pixel per cycle emitted after a 6-cycle read pipeline (the body part top emits
+    each frame twice: once to build the part stage's table, once to output)."""
+    return params.pixels + 7 + passes * (params.pixels + 6)
 
 
 def detect_stream(depth, first, last, params=DEFAULT, dp=DETECT_DEFAULT):

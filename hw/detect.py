@@ -80,8 +80,10 @@ class TempDiff(wiring.Component):
     long one cut. For each frame it computes ``E``/``near``/``gone`` per pixel through two 3x3
     windows (one over ``Q(D(t))``, one over the stored ``Q(D(t-1))``) and writes them to ``e_*``
     at address ``parity * pixels + index``; after a frame's last pixel it stalls its input for
-    ``flush_cycles`` advances to finish the map, then publishes the frame's ``counts[parity]``
-    and flips ``parity``. The first frame after reset has no previous frame: its E is empty.
+    ``flush_cycles`` advances to finish the map (and one cycle more: the window pipeline runs a
+    cycle behind the advance, whose enable is registered), then publishes the frame's
+    ``counts[parity]`` and flips ``parity``. The first frame after reset has no previous
+    frame: its E is empty.
     At most two published frames wait for the selection (one per parity): a third frame does
     not start until ``release`` says the oldest was used (a short frame is padded here without
     the engine, so without this it could overwrite a parity the selection still reads).
@@ -125,8 +127,8 @@ class TempDiff(wiring.Component):
         m.submodules.store = store = BankedStore(qb, P)
 
         # ---- framing (golden.pcnn.split_stream), the gate, and the advance source
-        WAIT, IN, PAD, FLUSH, END, PEND = range(6)
-        state = Signal(range(6))
+        WAIT, IN, PAD, FLUSH, DRAIN, END, PEND = range(7)
+        state = Signal(range(7))
         pos = Signal(range(jmax))        # index of the next pixel into the window pipeline
         px = Signal(range(W))
         py = Signal(range(H + 4))
@@ -201,7 +203,11 @@ class TempDiff(wiring.Component):
                 m.d.comb += [adv.eq(1), a_depth.eq(0)]
                 m.d.sync += fl.eq(fl + 1)
                 with m.If(fl == FL - 1):
-                    m.d.sync += [fl.eq(0), state.eq(END)]
+                    m.d.sync += [fl.eq(0), state.eq(DRAIN)]
+            with m.Case(DRAIN):
+                # the window pipeline runs one cycle behind the advance (``s_adv``): its last
+                # count lands now
+                m.d.sync += state.eq(END)
             with m.Case(END):
                 m.d.sync += [
                     parity.eq(~parity), have_prev.eq(1), n_near.eq(0), n_far.eq(0),
@@ -221,30 +227,47 @@ class TempDiff(wiring.Component):
         a_j = Mux(start, 0, pos)
         a_x = Mux(start, 0, px)
         a_y = Mux(start, 0, py)
-        next_y = Mux(a_x == W - 1, a_y + 1, a_y)
+        # The next position, computed from the registers in parallel with the handshake; the
+        # handshake (``start``, ``adv``) only picks at the end (it is the slow input here).
+        wrap = px == W - 1
+        pos1, px1, py1 = pos + 1, Mux(wrap, 0, px + 1), Mux(wrap, py + 1, py)
+        px_s, py_s = (0, 1) if W == 1 else (1, 0)       # after pixel 0
         with m.If(adv):
-            m.d.sync += [pos.eq(a_j + 1), px.eq(Mux(a_x == W - 1, 0, a_x + 1)), py.eq(next_y)]
+            m.d.sync += [pos.eq(Mux(start, 1, pos1)), px.eq(Mux(start, px_s, px1)),
+                         py.eq(Mux(start, py_s, py1))]
             if dp.floor:
+                rb = max(1, (H - 1).bit_length())
                 table = Array([Const(v, 16) for v in dp.floor])
-                m.d.sync += row_thr.eq(table[next_y[:max(1, (H - 1).bit_length())]])
+                row_next = Signal(16)
+                m.d.comb += row_next.eq(table[py1[:rb]])
+                m.d.sync += row_thr.eq(Mux(start, dp.floor[py_s] if py_s < H else 0,
+                                           row_next))
+        # The window pipeline runs one cycle behind the advance: its clock enable (hundreds of
+        # registers, the store, the line buffers) comes from a register, not from the handshake.
+        s_adv = Signal()
+        s_j = Signal(range(jmax))
+        s_x = Signal(range(W))
+        s_y = Signal(range(H + 4))
+        s_depth = Signal(16)
+        m.d.sync += [s_adv.eq(adv), s_j.eq(a_j), s_x.eq(a_x), s_y.eq(a_y), s_depth.eq(a_depth)]
 
         # ---- stage B (three advances on): Q(D(t)) and the stored Q(D(t-1)) of the same pixel;
         # the depth is quantised between the first and the second register
-        a_real = a_j < P
-        m.d.comb += [store.r_addr.eq(Mux(a_real, a_j, 0)), store.en.eq(adv)]
-        vals = dict(q=a_depth, j=a_j, x=a_x, y=a_y, real=a_real)
+        a_real = s_j < P
+        m.d.comb += [store.r_addr.eq(Mux(a_real, s_j, 0)), store.en.eq(s_adv)]
+        vals = dict(q=s_depth, j=s_j, x=s_x, y=s_y, real=a_real)
         widths = dict(q=16, j=range(jmax), x=range(W), y=range(H + 4), real=1)
         for k in range(BankedStore.LATENCY):
             if k == 1:
                 vals["q"] = _quantise(vals["q"], dp)
                 widths["q"] = qb
             nxt = {n: Signal(widths[n], name=f"b{k}_{n}") for n in vals}
-            with m.If(adv):
+            with m.If(s_adv):
                 m.d.sync += [nxt[n].eq(vals[n]) for n in vals]
             vals = nxt
         b_q, b_j, b_x, b_y, b_real = (vals[n] for n in ("q", "j", "x", "y", "real"))
         b_qp = store.r_data
-        m.d.comb += [store.w_addr.eq(b_j), store.w_data.eq(b_q), store.w_en.eq(adv & b_real)]
+        m.d.comb += [store.w_addr.eq(b_j), store.w_data.eq(b_q), store.w_en.eq(s_adv & b_real)]
 
         # ---- stage C: a column of each window (rows y-2, y-1, y at column x)
         def lines(value, name):
@@ -252,14 +275,14 @@ class TempDiff(wiring.Component):
             l2 = DelayLine(qb, W)
             m.submodules[name + "1"] = l1
             m.submodules[name + "2"] = l2
-            m.d.comb += [l1.en.eq(adv), l1.i.eq(value), l2.en.eq(adv), l2.i.eq(l1.o)]
+            m.d.comb += [l1.en.eq(s_adv), l1.i.eq(value), l2.en.eq(s_adv), l2.i.eq(l1.o)]
             return l2.o, l1.o, value
 
         def column(vals, name):
             hi = Signal(qb, name=name + "_hi")
             lo = Signal(qb, name=name + "_lo")
             mid = Signal(qb, name=name + "_mid")
-            with m.If(adv):
+            with m.If(s_adv):
                 m.d.sync += [hi.eq(_max(_max(vals[0], vals[1]), vals[2])),
                              lo.eq(_min(_min(vals[0], vals[1]), vals[2])), mid.eq(vals[1])]
             return hi, lo, mid
@@ -269,14 +292,14 @@ class TempDiff(wiring.Component):
         c_j = Signal(range(jmax))
         c_x = Signal(range(W))
         c_y = Signal(range(H + 4))
-        with m.If(adv):
+        with m.If(s_adv):
             m.d.sync += [c_j.eq(b_j), c_x.eq(b_x), c_y.eq(b_y)]
 
         # ---- stages D, E: the two columns before; the window is (E, D, C), its centre in D
         def shift(col, name):
             d = [Signal(qb, name=f"{name}_d{k}") for k in range(3)]
             e = [Signal(qb, name=f"{name}_e{k}") for k in range(3)]
-            with m.If(adv):
+            with m.If(s_adv):
                 m.d.sync += [d[k].eq(col[k]) for k in range(3)]
                 m.d.sync += [e[k].eq(d[k]) for k in range(3)]
             return d, e
@@ -294,7 +317,7 @@ class TempDiff(wiring.Component):
         f_wr = Signal()
         f_c = Signal(range(P))
         (hi_t, lo_t), (hi_p, lo_p) = window(ct, dt, et), window(cp, dpv, ep)
-        with m.If(adv):
+        with m.If(s_adv):
             m.d.sync += [
                 f["hi_t"].eq(hi_t), f["lo_t"].eq(lo_t), f["hi_p"].eq(hi_p), f["lo_p"].eq(lo_p),
                 f["qt"].eq(dt[2]), f["qp"].eq(dpv[2]),
@@ -308,7 +331,7 @@ class TempDiff(wiring.Component):
                                                  "inv_p", "inner", "wr")}
         g_c = Signal(range(P))
         qt, qp = f["qt"], f["qp"]
-        with m.If(adv):
+        with m.If(s_adv):
             m.d.sync += [
                 g["flat_t"].eq((f["hi_t"] - f["lo_t"]) <= dp.flat),
                 g["flat_p"].eq((f["hi_p"] - f["lo_p"]) <= dp.flat),
@@ -329,11 +352,11 @@ class TempDiff(wiring.Component):
         near = Signal()
         m.d.comb += [
             e_s.eq(e), near.eq(e & g["nearer"]),
-            self.e_en.eq(adv & f_wr),
+            self.e_en.eq(s_adv & f_wr),
             self.e_addr.eq(Mux(parity, P, 0) + f_c),
             self.e_near.eq(near), self.e_gone.eq(e_s & ~near),
         ]
-        with m.If(adv & f_wr & e_s):
+        with m.If(s_adv & f_wr & e_s):
             with m.If(near):
                 m.d.sync += n_near.eq(n_near + 1)
             with m.Else():
@@ -411,7 +434,7 @@ class Select(wiring.Component):
         m.submodules.cells = cells = BankedStore(cell, P)
         m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
         t_wr = table.write_port()
-        t_rd = table.read_port(transparent_for=(t_wr,))
+        t_rd = table.read_port()
         m.submodules.roots = roots = Memory(shape=p.seg_bits, depth=dp.max_segments, init=[])
         r_wr = roots.write_port()
         r_rd = roots.read_port()
@@ -507,19 +530,34 @@ class Select(wiring.Component):
         m.d.sync += [v4.eq(s3["v"]), upd4.eq(upd3), root4.eq(root3), cid4.eq(cid3),
                      near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(mask.r_data & have_prev),
                      last4.eq(s3["v"] & s3["last"])]
-        old = entry(t_rd.data)
+        # S5: the entry registered out of the block RAM (its clock-to-output stays off the
+        # adders), then read-modify-write. The read is two cycles old by then: the writes of
+        # the two pixels ahead are forwarded (matches found one stage early, at S4).
+        v5, upd5, root5, near5, gone5, pm5 = (Signal(name=f"{n}5") for n in
+                                              ("v", "upd", "root", "near", "gone", "pm"))
+        cid5 = Signal(ib)
+        old5 = Signal(entry)
         new = Signal(entry)
+        w1_v, w2_v = Signal(), Signal()
+        w1_a = Signal(ib)
+        w1_d, w2_d = Signal(entry), Signal(entry)
+        f1, f2 = Signal(), Signal()          # S5's entry is the one written 1 / 2 cycles ago
+        m.d.sync += [v5.eq(v4), upd5.eq(upd4), root5.eq(root4), cid5.eq(cid4),
+                     near5.eq(near4), gone5.eq(gone4), pm5.eq(pm4), old5.eq(t_rd.data),
+                     f1.eq(upd5 & (cid5 == cid4)), f2.eq(w1_v & (w1_a == cid4)),
+                     w1_v.eq(upd5), w1_a.eq(cid5), w1_d.eq(new), w2_v.eq(w1_v), w2_d.eq(w1_d)]
+        old = entry(Mux(f1, w1_d, Mux(f2, w2_d, old5)))
 
         def sat(a, b):
             return Mux(a == cm, cm, a + b)
 
-        with m.If(root4):
-            m.d.comb += [new.size.eq(1), new.kept.eq(pm4), new.hit.eq(near4),
-                         new.gone.eq(gone4)]
+        with m.If(root5):
+            m.d.comb += [new.size.eq(1), new.kept.eq(pm5), new.hit.eq(near5),
+                         new.gone.eq(gone5)]
         with m.Else():
-            m.d.comb += [new.size.eq(old.size + 1), new.kept.eq(old.kept + pm4),
-                         new.hit.eq(sat(old.hit, near4)), new.gone.eq(sat(old.gone, gone4))]
-        m.d.comb += [t_wr.addr.eq(cid4), t_wr.data.eq(new), t_wr.en.eq(upd4)]
+            m.d.comb += [new.size.eq(old.size + 1), new.kept.eq(old.kept + pm5),
+                         new.hit.eq(sat(old.hit, near5)), new.gone.eq(sat(old.gone, gone5))]
+        m.d.comb += [t_wr.addr.eq(cid5), t_wr.data.eq(new), t_wr.en.eq(upd5)]
 
         # ---- emit: E0 (cell read) .. E3 (cell) .. E4 (entry, root read) .. E5 (registered,
         # decided) .. output register
@@ -616,7 +654,7 @@ class Select(wiring.Component):
                 with m.If(v0 & inp.last):
                     m.d.sync += state.eq(WAITSUM)
             with m.Case(WAITSUM):
-                drained = ~v4
+                drained = ~v4 & ~v5
                 for st in stage:
                     drained = drained & ~st["v"]
                 with m.If(self.pcnn_summary.valid & drained):
