@@ -1,0 +1,29 @@
+"""The performance table of ``make bench`` from a result of the shape ``run_bench`` returns (the
+bench itself runs full-size co-simulations and is not part of the tests)."""
+
+from sim.bench import markdown
+
+
+def test_markdown_table_has_every_figure():
+    res = {
+        "chip": {"cycles_per_pixel_mean": {"pcnn": 6.1, "detect": 3.0, "parts": 3.4},
+                 "cycles_per_pixel_max": {"pcnn": 6.5, "detect": 3.0, "parts": 3.9},
+                 "interval_cycles_per_pixel": 6.4, "fps_at_fmax": 440.0,
+                 "fps_at_fmax_worst_frame": 430.0, "fmax_mhz": 71.1, "cosim_frames_per_s": 2.5},
+        "pcnn": {"cycles_per_pixel_mean": 5.3, "cycles_per_pixel_max": 6.0,
+                 "cosim_frames_per_s": 9.0},
+        "golden": {"whole_chip_frames_per_s": 3.0, "literal_pcnn_frames_per_s": 60.0,
+                   "sweep_model_frames_per_s": 5.0},
+        "render": {"render_frames_per_s": 80.0},
+        "resources": {"luts": 15195, "luts_pct": 18.17, "ffs": 11841, "brams": 206,
+                      "brams_pct": 99.04, "dsps": 9, "fmax_mhz": 71.08},
+        "training": {"seconds": 70.0, "pixels": 329000, "data": "build/paper"},
+    }
+    t = markdown(res)
+    lines = t.strip().splitlines()
+    assert lines[0] == "| what | figure |" and len(lines) == 11
+    for text in ("pcnn 6.1 / 6.5", "440.0 sustained", "15195 LUTs", "70.0 s for 329000",
+                 "2.5 / 9.0 full frames/s", "80.0 frames/s"):
+        assert text in t
+    del res["resources"], res["training"]
+    assert len(markdown(res).strip().splitlines()) == 9
