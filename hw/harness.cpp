@@ -260,11 +260,23 @@ int main(int argc, char** argv) {
     std::fwrite(sums.data(), 4, sums.size(), fs);
     std::fclose(fs);
     bool timeout = got < frames && !(idle_stop && pos == beats.size() && quiet >= idle_stop);
-    struct rusage ru;
-    getrusage(RUSAGE_SELF, &ru);
+    // peak memory of this process: VmHWM (ru_maxrss would carry the parent's peak across
+    // fork and exec on Linux)
+    long peak_kb = -1;
+    if (FILE* st = std::fopen("/proc/self/status", "r")) {
+        char line[256];
+        while (std::fgets(line, sizeof line, st))
+            if (std::strncmp(line, "VmHWM:", 6) == 0) peak_kb = std::atol(line + 6);
+        std::fclose(st);
+    }
+    if (peak_kb < 0) {
+        struct rusage ru;
+        getrusage(RUSAGE_SELF, &ru);
+        peak_kb = ru.ru_maxrss;
+    }
     std::printf("{\"cycles\": %llu, \"frames\": %ld, \"beats_in\": %zu, \"beats_out\": %zu, "
                 "\"resets\": [%s], \"max_rss_kb\": %ld, \"timeout\": %s}\n",
-                (unsigned long long)cycle, got, pos, outs.size(), resets.c_str(), ru.ru_maxrss,
+                (unsigned long long)cycle, got, pos, outs.size(), resets.c_str(), peak_kb,
                 timeout ? "true" : "false");
     return timeout ? 3 : 0;
 }

@@ -83,6 +83,16 @@ def soak_stream(frames, n, rng, params, *, bad=0.08, resets=0.03):
 
 
 def _rss_mb():
+    """The host's resident memory now (Linux ``/proc``; elsewhere its peak)."""
+    import gc
+    gc.collect()
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -160,17 +170,22 @@ def run_soak(frames=1000, *, params=None, dp=None, tables=None, scenes=None, see
         rep["chunks"].append({"frames": n, "resets": len(reset_at), "cycles": info["cycles"],
                               "sim_seconds": round(sim_s, 2),
                               "harness_max_rss_mb": round(info.get("max_rss_kb", 0) / 1024, 1),
-                              "host_max_rss_mb": round(_rss_mb(), 1)})
+                              "host_rss_mb": round(_rss_mb(), 1)})
         if log:
             c = rep["chunks"][-1]
             log(f"soak: {rep['frames_sent']}/{frames} frames, {rep['resets']} resets, "
-                f"{rep['mismatches']} mismatches; harness {c['harness_max_rss_mb']} MB, "
-                f"host {c['host_max_rss_mb']} MB")
+                f"{rep['mismatches']} mismatches; harness peak {c['harness_max_rss_mb']} MB, "
+                f"host {c['host_rss_mb']} MB")
     rep["seconds"] = round(time.time() - t0, 1)
+    # stable: the harness's peak is the same for every full chunk (within 10 % + 8 MB), and
+    # the host's resident memory after the second chunk (the first warms caches and builds)
+    # does not grow by more than 10 % + 20 MB to the last
     hr = [c["harness_max_rss_mb"] for c in rep["chunks"] if c["frames"] == chunk]
-    rep["memory_stable"] = (not hr or max(hr) <= 1.1 * min(hr) + 8)
-    host = [c["host_max_rss_mb"] for c in rep["chunks"]]
-    rep["host_rss_growth_mb"] = round(host[-1] - host[0], 1) if len(host) > 1 else 0.0
+    host = [c["host_rss_mb"] for c in rep["chunks"]]
+    base = host[1] if len(host) > 2 else host[0]
+    rep["host_rss_growth_mb"] = round(host[-1] - base, 1)
+    rep["memory_stable"] = ((not hr or max(hr) <= 1.1 * min(hr) + 8)
+                            and host[-1] <= 1.1 * base + 20)
     rep["passed"] = (rep["mismatches"] == 0 and rep["memory_stable"]
                      and rep["frames_checked"] + rep["frames_lost_at_reset"] > 0)
     return rep
