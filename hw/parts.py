@@ -49,7 +49,6 @@ from .layouts import (
     parts_top_summary_layout,
 )
 from .pcnn import check_params
-from .streams import SkidBuffer
 
 __all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "sat_bits",
            "FIFO_DEPTH", "DIV_STEPS"]
@@ -542,15 +541,9 @@ class PartsTop(wiring.Component):
         m.submodules.parts = parts = Parts(self._tables, p)
         m.submodules.merge = merge = Merge(p)
         m.submodules.keys = keys = KeyPointSums(p)
-        # register slices after the selection: the merge's ready (from the chip's output) and
-        # the part stage's no longer reach the selection's emit pipeline in the same cycle
-        m.submodules.tap_slice = tap_slice = SkidBuffer(detect_out_layout(p))
-        m.submodules.out_slice = out_slice = SkidBuffer(detect_out_layout(p))
         wiring.connect(m, wiring.flipped(self.i), det.i)
-        wiring.connect(m, det.tap, tap_slice.i)
-        wiring.connect(m, tap_slice.o, parts.i)
-        wiring.connect(m, det.o, out_slice.i)
-        wiring.connect(m, out_slice.o, merge.i)
+        wiring.connect(m, det.tap, parts.i)
+        wiring.connect(m, det.o, merge.i)
         wiring.connect(m, parts.o, merge.labels)
         wiring.connect(m, merge.o, keys.i)
         wiring.connect(m, keys.o, wiring.flipped(self.o))
