@@ -18,7 +18,8 @@ __all__ = ["DEVICES", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_F
 
 #: Fmax (MHz) of each top at 176x144 on the LFE5U-85F (nextpnr seed 1), as last measured with
 #: ``pcnnpose synth --top NAME``; the host's report turns cycles per frame into frames per
-#: second with it. Re-measure after changing a top (docs/chip.md has the history).
+#: second with it. Re-measure after changing a top (docs/chip.md has the history; the "detect"
+#: and "parts" figures predate the two path cuts that took "top" from 71.1 to 75.8 MHz).
 MEASURED_FMAX_MHZ = {"pcnn": 100.15, "detect": 72.7, "parts": 72.1, "top": 75.82}
 
 #: Port bits above which :func:`synthesize` wraps the top in :class:`SummaryShell` (the
