@@ -151,3 +151,46 @@ def test_serial_chip_pin_level_matches_golden():
         assert [s[f"kw_{n}"] for n in ("head", "torso")] == [int(c.sums.w[0]),
                                                              int(c.sums.w[2])]
     assert (got[1].part > 0).sum() > 20
+
+
+def test_serial_link_over_a_pty():
+    """The host driver's port handling (termios raw mode, 1 Mbaud, chunked writes, reads until
+    every frame is back) against a board emulated on the other end of a pseudo-terminal."""
+    import os
+    import pty
+    import threading
+
+    from hw.layouts import chip_summary_layout
+    from sim.board import SerialLink
+    p = P24
+    frames = mover_frames(12, 24, 3, 5)
+    n_in = 2 * p.pixels
+    layout = chip_summary_layout(DP, p)
+    master, slave = pty.openpty()
+
+    def board():
+        buf, k = b"", 0
+        while k < len(frames):
+            buf += os.read(master, 4096)
+            while len(buf) >= n_in and k < len(frames):
+                words = np.frombuffer(buf[:n_in], "<u2")
+                buf = buf[n_in:]
+                px = ((words & 0x3FFF) % 15 + 1).astype(np.uint8) | np.uint8(0x10)
+                summ = layout.const({"frame": k, "person_pixels": int(words[0] & 0x3FFF)})
+                value = summ.as_value().value
+                os.write(master, px.tobytes() + bytes([SUMMARY_SYNC])
+                         + value.to_bytes(summary_bytes(DP, p), "little"))
+                k += 1
+
+    t = threading.Thread(target=board, daemon=True)
+    t.start()
+    link = SerialLink(os.ttyname(slave), params=p, dp=DP, timeout_s=10)
+    got = link.run(frames)
+    link.close()
+    t.join(5)
+    os.close(slave)
+    os.close(master)
+    assert [g.summary["frame"] for g in got] == [0, 1, 2]
+    for g, f in zip(got, frames):
+        assert np.array_equal(g.part, (f % 15 + 1).astype(np.uint8)) and g.person.all()
+        assert g.summary["person_pixels"] == int(f.ravel()[0])
