@@ -8,28 +8,13 @@ from pathlib import Path
 
 from golden.chip import ChipConfig
 
+from .synth import DEVICES, report_figures
 from .toolchain import ToolError, tool_path, using_env
 
 __all__ = ["BOARDS", "build_bitstream"]
 
 #: board name -> ULX3S device
 BOARDS = {"ulx3s-85f": "85F", "ulx3s-45f": "45F", "ulx3s-25f": "25F", "ulx3s-12f": "12F"}
-
-
-def _figures(report):
-    """Resources and Fmax from a nextpnr ``--report`` JSON."""
-    util = report.get("utilization", {})
-
-    def used(name):
-        return int(util.get(name, {}).get("used", 0))
-
-    def avail(name):
-        return int(util.get(name, {}).get("available", 0))
-
-    clk = [v.get("achieved") for v in report.get("fmax", {}).values() if "achieved" in v]
-    return {"luts": used("TRELLIS_COMB"), "ffs": used("TRELLIS_FF"), "brams": used("DP16KD"),
-            "dsps": used("MULT18X18D"), "fmax_mhz": round(min(clk), 2) if clk else None,
-            "luts_total": avail("TRELLIS_COMB"), "brams_total": avail("DP16KD")}
 
 
 def build_bitstream(board="ulx3s-85f", out_dir="build/bitstream", config: ChipConfig = None,
@@ -72,7 +57,9 @@ def build_bitstream(board="ulx3s-85f", out_dir="build/bitstream", config: ChipCo
         raise ToolError(f"the build ended without {bit}")
     res = {"board": board, "width": config.params.width, "height": config.params.height,
            "clock_mhz": CLOCK_HZ / 1e6, "baud": baud, "seed": seed,
-           **_figures(json.loads((out / "report.json").read_text())),
+           **report_figures(json.loads((out / "report.json").read_text())),
+           "luts_total": DEVICES[f"LFE5U-{BOARDS[board]}"][2],
+           "brams_total": DEVICES[f"LFE5U-{BOARDS[board]}"][4],
            "bitstream": str(bit), "svf": str(out / f"{name}.svf"),
            "logs": [str(out / f"{name}.rpt"), str(out / f"{name}.tim")],
            "seconds": round(time.time() - t, 1)}

@@ -525,11 +525,9 @@ class Select(wiring.Component):
         near4 = Signal()
         gone4 = Signal()
         pm4 = Signal()
-        last4 = Signal()
         en3 = ebuf.r_data
         m.d.sync += [v4.eq(s3["v"]), upd4.eq(upd3), root4.eq(root3), cid4.eq(cid3),
-                     near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(mask.r_data & have_prev),
-                     last4.eq(s3["v"] & s3["last"])]
+                     near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(mask.r_data & have_prev)]
         # S5: the entry registered out of the block RAM (its clock-to-output stays off the
         # adders), then read-modify-write. The read is two cycles old by then: the writes of
         # the two pixels ahead are forwarded (matches found one stage early, at S4).

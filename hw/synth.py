@@ -14,7 +14,8 @@ from golden.params import DEFAULT, PcnnParams
 
 from .toolchain import BUILD, config_hash, run_tool
 
-__all__ = ["DEVICES", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ"]
+__all__ = ["DEVICES", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ",
+           "report_figures"]
 
 #: Fmax (MHz) of each top at 176x144 on the LFE5U-85F (nextpnr seed 1), as last measured with
 #: ``pcnnpose synth --top NAME``; the host's report turns cycles per frame into frames per
@@ -89,9 +90,17 @@ DEVICES = {
 }
 
 
-def _used(util, name):
-    entry = util.get(name, {})
-    return int(entry.get("used", 0))
+def report_figures(report):
+    """Cells used and Fmax from a nextpnr ``--report`` JSON (``fmax_mhz``: the slowest clock's
+    achieved frequency, None without a clock)."""
+    util = report.get("utilization", {})
+
+    def used(name):
+        return int(util.get(name, {}).get("used", 0))
+
+    clk = [v.get("achieved") for v in report.get("fmax", {}).values() if "achieved" in v]
+    return {"luts": used("TRELLIS_COMB"), "ffs": used("TRELLIS_FF"), "brams": used("DP16KD"),
+            "dsps": used("MULT18X18D"), "fmax_mhz": round(min(clk), 2) if clk else None}
 
 
 def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, freq_mhz=100,
@@ -125,20 +134,12 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
               "--seed", str(seed), "--timing-allow-fail"],
              cwd=d, log=d / "nextpnr.log", what="nextpnr-ecp5")
     t_pnr = time.time() - t
-    rep = json.loads((d / "report.json").read_text())
-    util = rep.get("utilization", {})
-    fmax = rep.get("fmax", {})
-    clk = [v.get("achieved") for v in fmax.values() if "achieved" in v]
     res = {
         "top": top,
         "device": device,
         "width": params.width,
         "height": params.height,
-        "luts": _used(util, "TRELLIS_COMB"),
-        "ffs": _used(util, "TRELLIS_FF"),
-        "brams": _used(util, "DP16KD"),
-        "dsps": _used(util, "MULT18X18D"),
-        "fmax_mhz": round(min(clk), 2) if clk else None,
+        **report_figures(json.loads((d / "report.json").read_text())),
         "luts_total": luts_total,
         "ffs_total": ffs_total,
         "brams_total": ebr_total,

@@ -26,7 +26,7 @@ from golden import pcnn
 from golden.params import DEFAULT, DETECT_DEFAULT, PcnnParams
 
 __all__ = ["Host", "Report", "FrameReport", "beats_of", "split_results", "frame_mismatches",
-           "SIMULATORS", "STAGES"]
+           "by_stage", "SIMULATORS", "STAGES"]
 
 SIMULATORS = ("verilator", "icarus", "amaranth")
 #: top -> the stages it contains, in pipeline order
@@ -76,6 +76,14 @@ _FIELD_STAGE = {"part": "parts", "weight": "parts", "scale": "parts", "p_cycles"
                 "keypoints": "parts",
                 "t": "pcnn", "seg": "pcnn", "s": "pcnn", "sweeps": "pcnn", "converged": "pcnn",
                 "cycles": "pcnn", "framing": "pcnn", "flags": "chip", "frame": "chip"}
+
+
+def by_stage(mismatches, stages):
+    """:func:`frame_mismatches`' fields summed per stage of ``stages``."""
+    out = dict.fromkeys(stages, 0)
+    for name, n in mismatches.items():
+        out[_FIELD_STAGE.get(name, "detect")] += n
+    return out
 
 
 def frame_mismatches(h, frame, ref, sel, params, parts=None, n_layers=None, index=None):
@@ -344,9 +352,8 @@ class Host:
         reports = []
         n_layers = self.tables.n_layers if self.tables is not None else None
         for k, (h, f, r, sel, prt) in enumerate(zip(hw, cut, refs, sels, partss)):
-            mism = dict.fromkeys(STAGES[self.top], 0)
-            for name, n in frame_mismatches(h, f, r, sel, p, prt, n_layers, k).items():
-                mism[_FIELD_STAGE.get(name, "detect")] += n
+            mism = by_stage(frame_mismatches(h, f, r, sel, p, prt, n_layers, k),
+                            STAGES[self.top])
             busy = h["cycles"] - h["stalls"]
             cycles = {"pcnn": busy}
             if sel is not None:

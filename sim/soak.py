@@ -19,7 +19,7 @@ import numpy as np
 
 from golden.chip import ChipConfig, run_chip
 
-from .host import _FIELD_STAGE, STAGES, frame_mismatches, split_results
+from .host import STAGES, by_stage, frame_mismatches, split_results
 
 __all__ = ["soak_stream", "run_soak", "MAX_LOST", "KINDS"]
 
@@ -152,8 +152,8 @@ def run_soak(frames=1000, *, params=None, dp=None, tables=None, scenes=None, see
             for k, (h, c) in enumerate(zip(hw, want)):
                 mm = frame_mismatches(h, c.frame, c.pcnn, c.sel, p, c.parts,
                                       cfg.tables.n_layers, c.index)
-                for name, v in mm.items():
-                    rep["mismatches_by_stage"][_FIELD_STAGE.get(name, "detect")] += v
+                for stage, v in by_stage(mm, STAGES["top"]).items():
+                    rep["mismatches_by_stage"][stage] += v
                     rep["mismatches"] += v
                 bad_fields = {name: v for name, v in mm.items() if v}
                 if bad_fields and len(rep["failures"]) < 10:

@@ -9,7 +9,7 @@ from test_parts_golden import random_model
 
 from golden.chip import FLAGS, ChipConfig, frame_flags, run_chip
 from golden.features import nominal_focal
-from sim.host import STAGES, Host, frame_mismatches, split_results
+from sim.host import STAGES, Host, beats_of, frame_mismatches, split_results
 from sim.pysim import AmaranthSim
 
 
@@ -85,14 +85,9 @@ def test_host_reports_the_chip_stage():
     assert rep.stages == STAGES["top"] and rep.mismatches == 0
     assert "chip" in rep.mismatches_by_stage
     h, (r, s, prt) = rep.frames[2].hw, rep.frames[2].ref
-    f = run_chip(*_beats(frames), ChipConfig(P24, DP, tables))[2].frame
+    f = run_chip(*beats_of(frames), ChipConfig(P24, DP, tables))[2].frame
     mm = frame_mismatches(h, f, r, s, P24, prt, tables.n_layers, index=3)
     assert mm["frame"] == 1 and mm["flags"] == 0 and mm["part"] == 0
-
-
-def _beats(frames):
-    from sim.host import beats_of
-    return beats_of(frames)
 
 
 def test_chip_config_resolves_the_shipped_model():
