@@ -161,6 +161,7 @@ int main(int argc, char** argv) {
     std::vector<uint64_t> outs;
     outs.reserve(beats.size() + 1024);
     std::vector<uint32_t> sums;
+    std::vector<uint64_t> sum_at;   // the cycle of each summary's handshake
     const int SW = SUM_WORDS;
     uint32_t sw[SUM_WORDS > 0 ? SUM_WORDS : 1];
 
@@ -223,6 +224,7 @@ int main(int argc, char** argv) {
         if (s_fire) {
             get_words(top->SUMMARY_PAYLOAD, sw, SW);
             sums.insert(sums.end(), sw, sw + SW);
+            sum_at.push_back(cycle);
             got++;
             if (trace_frame >= 0 && got == trace_frame + 1) trace_to = cycle;
         }
@@ -274,9 +276,15 @@ int main(int argc, char** argv) {
         getrusage(RUSAGE_SELF, &ru);
         peak_kb = ru.ru_maxrss;
     }
+    std::string at;
+    for (size_t k = 0; k < sum_at.size(); k++) {
+        at += k ? ", " : "";
+        at += std::to_string(sum_at[k]);
+    }
     std::printf("{\"cycles\": %llu, \"frames\": %ld, \"beats_in\": %zu, \"beats_out\": %zu, "
-                "\"resets\": [%s], \"max_rss_kb\": %ld, \"timeout\": %s}\n",
-                (unsigned long long)cycle, got, pos, outs.size(), resets.c_str(), peak_kb,
-                timeout ? "true" : "false");
+                "\"resets\": [%s], \"summary_at\": [%s], \"max_rss_kb\": %ld, "
+                "\"timeout\": %s}\n",
+                (unsigned long long)cycle, got, pos, outs.size(), resets.c_str(), at.c_str(),
+                peak_kb, timeout ? "true" : "false");
     return timeout ? 3 : 0;
 }

@@ -86,6 +86,7 @@ def run_bench(frames=8, seed=1, log=print, synth_json="build/synth-top.json", tr
                                   for s, v in per_stage.items()},
         "cycles_per_pixel_max": {s: round(max(v) / px, 3) for s, v in per_stage.items()},
         "interval_cycles_per_pixel": j["interval_cycles_per_pixel"],
+        "steady_interval_cycles_per_pixel": j["steady_interval_cycles_per_pixel"],
         "fmax_mhz": j["fmax_mhz"],
         "fps_at_fmax": j["fps_at_fmax"],
         "fps_at_fmax_worst_frame": j["fps_at_fmax_worst_frame"],
@@ -95,8 +96,9 @@ def run_bench(frames=8, seed=1, log=print, synth_json="build/synth-top.json", tr
     }
     c = res["chip"]
     log(f"whole chip (Verilator, {len(demo)} demo frames): {j['mismatches']} mismatches; "
-        f"cycles/pixel mean {c['cycles_per_pixel_mean']}, sustained "
-        f"{c['interval_cycles_per_pixel']}; {c['fps_at_fmax']} frames/s at {c['fmax_mhz']} "
+        f"cycles/pixel mean {c['cycles_per_pixel_mean']}, steady-state interval "
+        f"{c['steady_interval_cycles_per_pixel']} (with fill and drain "
+        f"{c['interval_cycles_per_pixel']}); {c['fps_at_fmax']} frames/s at {c['fmax_mhz']} "
         f"MHz; co-simulation {c['cosim_frames_per_s']} frames/s")
 
     # ---- the PCNN engine alone (the bottleneck stage), on the mixed set
@@ -143,8 +145,9 @@ def markdown(res):
         ("cycles per pixel, per stage (demo clip, mean / max)",
          "; ".join(f"{s} {c['cycles_per_pixel_mean'][s]} / {c['cycles_per_pixel_max'][s]}"
                    for s in c["cycles_per_pixel_mean"])),
-        ("sustained cycles per pixel, whole chip (stages overlapped)",
-         str(c["interval_cycles_per_pixel"])),
+        ("sustained cycles per pixel, whole chip (stages overlapped; steady state, and over the "
+         "whole run with fill and drain)",
+         f"{c['steady_interval_cycles_per_pixel']}; {c['interval_cycles_per_pixel']}"),
         ("frames per second at Fmax", f"{c['fps_at_fmax']} sustained, "
          f"{c['fps_at_fmax_worst_frame']} at the slowest frame ({c['fmax_mhz']} MHz)"),
         ("PCNN engine alone, cycles per pixel (demo + stand-in, mean / max)",

@@ -165,6 +165,7 @@ class Report:
     build_seconds: float
     sim_cycles: int
     top: str = "pcnn"
+    summary_at: list | None = None   # cycle of each summary's handshake (Verilator only)
 
     @property
     def stages(self):
@@ -190,6 +191,22 @@ class Report:
         return self.sim_cycles / len(self.frames) if self.frames else 0
 
     @property
+    def steady_interval_cycles(self):
+        """Cycles per frame in the steady state: from the first frame's summary to the last's,
+        over the frames between (the pipeline's fill and the last frame's drain left out; the
+        input is offered as fast as the chip takes it). None without summary times or with
+        fewer than 2 frames."""
+        at = self.summary_at
+        if not at or len(at) < 2 or len(at) != len(self.frames):
+            return None
+        return (at[-1] - at[0]) / (len(at) - 1)
+
+    @property
+    def throughput_cycles(self):
+        """The frame interval the frames/s figures use: the steady one where known."""
+        return self.steady_interval_cycles or self.interval_cycles
+
+    @property
     def fmax_mhz(self):
         """The recorded Fmax of this top (``hw.synth.MEASURED_FMAX_MHZ``), at the frame size it
         was measured at (176x144); None otherwise."""
@@ -202,6 +219,7 @@ class Report:
         n = len(self.frames)
         fmax = self.fmax_mhz
         worst = self.cycles_per_frame["total"] if self.frames else 0
+        steady = self.steady_interval_cycles
         return {
             "top": self.top,
             "stages": list(self.stages),
@@ -213,9 +231,12 @@ class Report:
                                  for k, v in self.cycles_per_frame.items()},
             "interval_cycles": round(self.interval_cycles, 1),
             "interval_cycles_per_pixel": round(self.interval_cycles / self.params.pixels, 3),
+            "steady_interval_cycles": (round(steady, 1) if steady else None),
+            "steady_interval_cycles_per_pixel": (round(steady / self.params.pixels, 3)
+                                                 if steady else None),
             "fmax_mhz": fmax,
-            "fps_at_fmax": (round(fmax * 1e6 / self.interval_cycles, 1)
-                            if fmax and self.interval_cycles else None),
+            "fps_at_fmax": (round(fmax * 1e6 / self.throughput_cycles, 1)
+                            if fmax and self.throughput_cycles else None),
             "fps_at_fmax_worst_frame": round(fmax * 1e6 / worst, 1) if fmax and worst else None,
             "sweeps": [f.sweeps for f in self.frames],
             "converged": [f.converged for f in self.frames],
@@ -258,6 +279,10 @@ class Report:
             f"{j['cycles_per_frame']['total']} = {j['cycles_per_pixel']['total']} cycles/pixel",
             f"sustained interval over the run (every stage overlapped, drain included): "
             f"{j['interval_cycles']} cycles/frame = {j['interval_cycles_per_pixel']} cycles/pixel",
+            (f"steady-state interval (first summary to last, fill and drain left out): "
+             f"{j['steady_interval_cycles']} cycles/frame = "
+             f"{j['steady_interval_cycles_per_pixel']} cycles/pixel" if j["steady_interval_cycles"]
+             else "steady-state interval: needs Verilator and at least 2 frames"),
             (f"at the synthesised Fmax of {j['fmax_mhz']} MHz (pcnnpose synth --top {self.top}): "
              f"{j['fps_at_fmax']} frames/s sustained, {j['fps_at_fmax_worst_frame']} at the "
              f"slowest frame" if j["fmax_mhz"] else
@@ -368,4 +393,5 @@ class Host:
         return Report(simulator=self.simulator, params=p, frames=reports,
                       sim_seconds=info["seconds"], golden_seconds=golden_seconds,
                       build_seconds=getattr(self.backend, "build_seconds", 0.0),
-                      sim_cycles=info["cycles"], top=self.top)
+                      sim_cycles=info["cycles"], top=self.top,
+                      summary_at=info.get("summary_at"))

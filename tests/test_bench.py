@@ -8,7 +8,8 @@ def test_markdown_table_has_every_figure():
     res = {
         "chip": {"cycles_per_pixel_mean": {"pcnn": 6.1, "detect": 3.0, "parts": 3.4},
                  "cycles_per_pixel_max": {"pcnn": 6.5, "detect": 3.0, "parts": 3.9},
-                 "interval_cycles_per_pixel": 6.4, "fps_at_fmax": 440.0,
+                 "interval_cycles_per_pixel": 6.4,
+                 "steady_interval_cycles_per_pixel": 5.9, "fps_at_fmax": 440.0,
                  "fps_at_fmax_worst_frame": 430.0, "fmax_mhz": 71.1, "cosim_frames_per_s": 2.5},
         "pcnn": {"cycles_per_pixel_mean": 5.3, "cycles_per_pixel_max": 6.0,
                  "cosim_frames_per_s": 9.0},
@@ -22,7 +23,7 @@ def test_markdown_table_has_every_figure():
     t = markdown(res)
     lines = t.strip().splitlines()
     assert lines[0] == "| what | figure |" and len(lines) == 11
-    for text in ("pcnn 6.1 / 6.5", "440.0 sustained", "15195 LUTs", "70.0 s for 329000",
+    for text in ("pcnn 6.1 / 6.5", "440.0 sustained", "| 5.9; 6.4 |", "15195 LUTs", "70.0 s for 329000",
                  "2.5 / 9.0 full frames/s", "80.0 frames/s"):
         assert text in t
     del res["resources"], res["training"]

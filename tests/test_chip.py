@@ -88,6 +88,27 @@ def test_host_reports_the_chip_stage():
     f = run_chip(*beats_of(frames), ChipConfig(P24, DP, tables))[2].frame
     mm = frame_mismatches(h, f, r, s, P24, prt, tables.n_layers, index=3)
     assert mm["frame"] == 1 and mm["flags"] == 0 and mm["part"] == 0
+    # the harness's summary times: one per frame, in order, the first after frame 0 went
+    # through the PCNN engine, the last before the run ended
+    at = rep.summary_at
+    assert len(at) == len(frames) and all(b > a for a, b in zip(at, at[1:]))
+    assert at[0] >= rep.frames[0].cycles["pcnn"] and at[-1] < rep.sim_cycles
+    assert rep.steady_interval_cycles == (at[-1] - at[0]) / (len(at) - 1)
+    assert rep.to_json()["fps_at_fmax"] is None   # no Fmax recorded at 24x12
+
+
+def test_steady_interval_leaves_out_fill_and_drain():
+    from golden.params import DEFAULT
+    from sim.host import FrameReport, Report
+    fr = [FrameReport(k, dict.fromkeys(STAGES["top"], 0), {"total": 100}, 1, True, 0, {}, None)
+          for k in range(3)]
+    rep = Report("verilator", DEFAULT, fr, 1.0, 1.0, 0.0, sim_cycles=900, top="top",
+                 summary_at=[500, 600, 700])
+    assert rep.steady_interval_cycles == 100 and rep.interval_cycles == 300
+    assert rep.throughput_cycles == 100
+    assert rep.to_json()["steady_interval_cycles_per_pixel"] == round(100 / DEFAULT.pixels, 3)
+    rep.summary_at = None   # Icarus and Amaranth backends: the whole-run figure
+    assert rep.steady_interval_cycles is None and rep.throughput_cycles == 300
 
 
 def test_chip_config_resolves_the_shipped_model():
