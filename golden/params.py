@@ -118,6 +118,19 @@ class PcnnParams:
 DEFAULT = PcnnParams()
 
 
+def default_lanes(width):
+    """The lane count the commands use when none is given: 4 where the engine can take it (a
+    width that is a multiple of 4 and at least 40), else 2 (at least 18 and even), else 1. Four
+    lanes take the PCNN engine, the whole chip's slowest stage, from about 5.8 to 4.0 cycles
+    per pixel at full size (docs/chip.md 6). ``DEFAULT`` itself keeps 2 (the lane count of
+    every small-frame test and of the engine's own synthesis figure)."""
+    if width >= 40 and width % 4 == 0:
+        return 4
+    if width >= 18 and width % 2 == 0:
+        return 2
+    return 1
+
+
 @dataclass(frozen=True)
 class DetectParams:
     """Constants of the detection stage: floor gate, temporal difference (DESIGN.md 3.1) and

@@ -249,9 +249,9 @@ PIPE_CYCLES = 11
 
 
 def steps_per_pixel(n_layers):
-    """Table-read steps of one ROI pixel: two reads each, four per box, the pixel's own box and
-    two bins per layer."""
-    return 2 * (2 * n_layers + 1)
+    """Table-read steps of one ROI pixel: one box per step (its four corners read at once from
+    the table's four read ports), the pixel's own box and two bins per layer."""
+    return 2 * n_layers + 1
 
 
 def parts_cycles(res: PartsResult, n_layers, params: PcnnParams = DEFAULT):

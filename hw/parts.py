@@ -19,12 +19,12 @@ Dataflow of :class:`PartsTop`::
 2. *Scale*: an 8-step restoring divider gives the mean nearness; its top 6 bits are the scale
    bucket that selects the row of the bin-geometry and threshold ROMs.
 3. *Classify*: the ROI's bounding box is scanned in raster order (one cycle per pixel); each ROI
-   pixel runs a fixed program of ``2 * (2L + 1)`` steps, two table reads per step (the table's
-   two ports): the pixel's own 1x1 box (its nearness), then each layer's two bins, four corner
-   reads per box. A pipeline behind the reads sums the corners, compares (one multiply
-   ``n(x) * A`` per ``sil`` bin) and shifts the 2-bit node indices into the leaf address; the
-   leaf ROM gives ``(part, weight)``. A 4-entry output FIFO with credits: a pixel is only
-   started when its result has room.
+   pixel runs a fixed program of ``2L + 1`` steps, one box per step, its four corners read at
+   once (the table's four read ports, :class:`SatStore`): the pixel's own 1x1 box (its
+   nearness), then each layer's two bins. A pipeline behind the reads sums the corners,
+   compares (one multiply ``n(x) * A`` per ``sil`` bin) and shifts the 2-bit node indices into
+   the leaf address; the leaf ROM gives ``(part, weight)``. A 4-entry output FIFO with
+   credits: a pixel is only started when its result has room.
 """
 
 from amaranth.hdl import Cat, Const, Module, Mux, Shape, Signal, signed
@@ -49,6 +49,7 @@ from .layouts import (
     parts_top_summary_layout,
 )
 from .pcnn import check_params
+from .streams import SkidBuffer
 
 __all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "sat_bits",
            "FIFO_DEPTH", "DIV_STEPS"]
@@ -77,75 +78,137 @@ def check_tables(component, params, tables):
 
 
 class SatStore(wiring.Component):
-    """A frame-sized table in banks of ``bank_depth`` words: port A reads or writes (one
-    address, so each bank maps to one true-dual-port block RAM), port B reads. Both reads have
-    latency :attr:`LATENCY` (address, block RAM, bank output and bank multiplexer registered);
-    a write presented in cycle c is visible to reads presented from cycle c + 1 on.
+    """A frame-sized table in banks of ``bank_depth`` words with four read ports: port A reads
+    or writes (a write goes to every copy), ports B, C and D read. All reads have latency
+    :attr:`LATENCY` (address, block RAM, bank output and bank multiplexer registered); a write
+    presented in cycle c is visible to reads presented from cycle c + 1 on. Port C's data is
+    undefined after a cycle that writes (the write takes that port's address in the block
+    RAM); ports A, B and D read normally meanwhile.
+
+    Four reads need two copies of each bank, each a true-dual-port block RAM with one port
+    that reads or writes and one that reads. Yosys's memory mapping (0.70) does not fold a
+    write port into a read port, so it would give every read port its own copy: on an ECP5
+    (a platform whose ``family`` is ``"ecp5"``: the amaranth-boards ULX3S, and
+    :data:`hw.synth.ECP5` for ``pcnnpose synth``) the banks are ``DP16KD`` primitives wired
+    here (:func:`dp16kd_bank`, their output register inside the block RAM); elsewhere
+    (simulation, Verilog for Verilator and Icarus) a behavioural memory with four read ports.
 
     Members
     -------
     a_addr, a_wdata, a_we : In
     a_data : Out
-    b_addr : In
-    b_data : Out
+    b_addr, c_addr, d_addr : In
+    b_data, c_data, d_data : Out
     """
 
     LATENCY = 4
+    PORTS = "abcd"
 
     def __init__(self, width, depth, bank_depth=2048):
         self._width = width
         self._depth = depth
         self._bank_depth = min(bank_depth, depth)
-        super().__init__({
-            "a_addr": In(range(depth)), "a_wdata": In(width), "a_we": In(1),
-            "a_data": Out(width), "b_addr": In(range(depth)), "b_data": Out(width),
-        })
+        ports = {"a_wdata": In(width), "a_we": In(1)}
+        for n in self.PORTS:
+            ports[f"{n}_addr"] = In(range(depth))
+            ports[f"{n}_data"] = Out(width)
+        super().__init__(ports)
 
     def elaborate(self, platform):
         m = Module()
+        ecp5 = getattr(platform, "family", None) == "ecp5"
         bd = self._bank_depth
         nbanks = (self._depth + bd - 1) // bd
         abits = (bd - 1).bit_length()
-        aa = Signal(range(self._depth))
-        ad = Signal(self._width)
+        w = self._width
+        # registered inputs; port C's block-RAM port is the second copy's write port
+        addr = {n: Signal(range(self._depth), name=f"{n}a") for n in self.PORTS}
+        ad = Signal(w)
         awe = Signal()
-        ba = Signal(range(self._depth))
-        m.d.sync += [aa.eq(self.a_addr), ad.eq(self.a_wdata), awe.eq(self.a_we),
-                     ba.eq(self.b_addr)]
-        sa1, sa2 = Signal(range(nbanks)), Signal(range(nbanks))
-        sb1, sb2 = Signal(range(nbanks)), Signal(range(nbanks))
-        m.d.sync += [sa1.eq(aa >> abits), sa2.eq(sa1), sb1.eq(ba >> abits), sb2.eq(sb1)]
-        qa, qb = [], []
+        m.d.sync += [addr["a"].eq(self.a_addr), addr["b"].eq(self.b_addr),
+                     addr["c"].eq(Mux(self.a_we, self.a_addr, self.c_addr)),
+                     addr["d"].eq(self.d_addr), ad.eq(self.a_wdata), awe.eq(self.a_we)]
+        sel = {}
+        for n in self.PORTS:
+            s1, s2 = Signal(range(nbanks), name=f"s{n}1"), Signal(range(nbanks), name=f"s{n}2")
+            m.d.sync += [s1.eq(addr[n] >> abits), s2.eq(s1)]
+            sel[n] = s2
         low = (lambda a: a[:abits]) if nbanks > 1 else (lambda a: a)
+        q = {n: [] for n in self.PORTS}
         for k in range(nbanks):
             depth_k = min(bd, self._depth - k * bd)
-            mem = Memory(shape=self._width, depth=depth_k, init=[])
-            m.submodules[f"bank{k}"] = mem
-            wr = mem.write_port()
-            # transparent: port A's read and write then map to one block-RAM port (the
-            # part stage never reads and writes port A in the same cycle)
-            ra = mem.read_port(transparent_for=(wr,))
-            rb = mem.read_port()
-            m.d.comb += [wr.addr.eq(low(aa)), wr.data.eq(ad),
-                         wr.en.eq(awe & ((aa >> abits) == k)),
-                         ra.addr.eq(low(aa)), rb.addr.eq(low(ba))]
-            a_k = Signal(self._width, name=f"qa{k}")
-            b_k = Signal(self._width, name=f"qb{k}")
-            m.d.sync += [a_k.eq(ra.data), b_k.eq(rb.data)]
-            qa.append(a_k)
-            qb.append(b_k)
-        oa = Signal(self._width)
-        ob = Signal(self._width)
-        with m.Switch(sa2):
-            for k, q in enumerate(qa):
-                with m.Case(k):
-                    m.d.sync += oa.eq(q)
-        with m.Switch(sb2):
-            for k, q in enumerate(qb):
-                with m.Case(k):
-                    m.d.sync += ob.eq(q)
-        m.d.comb += [self.a_data.eq(oa), self.b_data.eq(ob)]
+            we_k = awe & ((addr["a"] >> abits) == k)
+            outs = {n: Signal(w, name=f"q{n}{k}") for n in self.PORTS}
+            if ecp5:
+                # copy 0: A (read/write) + B, copy 1: C (read, or the write) + D
+                for c, (p0, p1) in enumerate((("a", "b"), ("c", "d"))):
+                    dp16kd_bank(m, f"bank{k}_{c}", depth_k, w, low(addr[p0]), ad, we_k,
+                                outs[p0], low(addr[p1]), outs[p1])
+            else:
+                mem = Memory(shape=w, depth=depth_k, init=[])
+                m.submodules[f"bank{k}"] = mem
+                wr = mem.write_port()
+                m.d.comb += [wr.addr.eq(low(addr["a"])), wr.data.eq(ad), wr.en.eq(we_k)]
+                for n in self.PORTS:
+                    rp = mem.read_port()
+                    m.d.comb += rp.addr.eq(low(addr[n]))
+                    m.d.sync += outs[n].eq(rp.data)
+            for n in self.PORTS:
+                q[n].append(outs[n])
+        for n in self.PORTS:
+            o = Signal(w, name=f"o{n}")
+            with m.Switch(sel[n]):
+                for k, qk in enumerate(q[n]):
+                    with m.Case(k):
+                        m.d.sync += o.eq(qk)
+            m.d.comb += getattr(self, f"{n}_data").eq(o)
         return m
+
+
+DP16KD_BITS = 18 * 1024
+
+
+def dp16kd_bank(m, name, depth, width, addr0, wdata, we, q0, addr1, q1):
+    """One copy of a table bank in ECP5 ``DP16KD`` block RAMs (true dual port): port A (address
+    ``addr0``) writes ``wdata`` when ``we``, else reads into ``q0``; port B reads ``addr1``
+    into ``q1``. Each port reads with two cycles of latency (the array, then the block RAM's
+    own output register: ``REGMODE OUTREG``), as the behavioural bank's read port and output
+    register. Banks of up to 1024 words use the 1024 x 18 configuration, up to 2048 the
+    2048 x 9 one; the word address sits in the top address pins (``AD13..AD4`` or
+    ``AD13..AD3``), the low ones are 0, and in the x18 configuration ``ADA1``/``ADA0`` are the
+    two byte-write enables (both set)."""
+    from amaranth.hdl import ClockSignal, Instance
+    if depth <= 1024:
+        dw, shift = 18, 4
+    elif depth <= 2048:
+        dw, shift = 9, 3
+    else:
+        raise ValueError(f"a DP16KD bank holds at most 2048 words, not {depth}")
+    for j in range((width + dw - 1) // dw):
+        lo, hi = j * dw, min(width, (j + 1) * dw)
+        ports = {}
+        for side, a, q in (("A", addr0, q0), ("B", addr1, q1)):
+            aw = Signal(14, name=f"{name}_{j}_ad{side.lower()}")
+            m.d.comb += aw.eq(a << shift)
+            if dw == 18 and side == "A":
+                m.d.comb += aw[:2].eq(0b11)       # byte-write enables
+            for b in range(14):
+                ports[f"i_AD{side}{b}"] = aw[b]
+            dout = Signal(18, name=f"{name}_{j}_do{side.lower()}")
+            for b in range(18):
+                ports[f"o_DO{side}{b}"] = dout[b]
+                ports[f"i_DI{side}{b}"] = (wdata[lo + b] if side == "A" and lo + b < hi
+                                           else Const(0))
+            m.d.comb += q[lo:hi].eq(dout[:hi - lo])
+            ports.update({f"i_CLK{side}": ClockSignal(), f"i_CE{side}": Const(1),
+                          f"i_OCE{side}": Const(1), f"i_RST{side}": Const(0),
+                          f"i_WE{side}": we if side == "A" else Const(0),
+                          **{f"i_CS{side}{b}": Const(0) for b in range(3)}})
+        m.submodules[f"{name}_{j}"] = Instance(
+            "DP16KD", p_DATA_WIDTH_A=dw, p_DATA_WIDTH_B=dw, p_REGMODE_A="OUTREG",
+            p_REGMODE_B="OUTREG", p_RESETMODE="SYNC", p_ASYNC_RESET_RELEASE="SYNC",
+            p_CSDECODE_A="0b000", p_CSDECODE_B="0b000", p_WRITEMODE_A="NORMAL",
+            p_WRITEMODE_B="NORMAL", p_GSR="DISABLED", **ports)
 
 
 def _geom_layout():
@@ -176,7 +239,7 @@ class Parts(wiring.Component):
 
     @property
     def steps(self):
-        """Read steps per ROI pixel: two table reads each, four per box, 2L + 1 boxes."""
+        """Read steps per ROI pixel: one box (four table reads) each, 2L + 1 boxes."""
         return steps_per_pixel(self._tables.n_layers)
 
     def elaborate(self, platform):
@@ -301,63 +364,60 @@ class Parts(wiring.Component):
         m.d.comb += roi_rd.addr.eq(Mux(seen, ra, sa))
         issue = Signal()
         m.d.comb += issue.eq(state == STEP)
-        box = j >> 1
-        half = j[0]
+        box = j
         m.d.comb += g_rd.addr.eq(gbase + box)
-        i1 = dict(v=Signal(), x=Signal(range(W)), y=Signal(range(H)), box=Signal(range(NB)),
-                  half=Signal())
-        m.d.sync += [i1["v"].eq(issue), i1["x"].eq(px), i1["y"].eq(py), i1["box"].eq(box),
-                     i1["half"].eq(half)]
+        i1 = dict(v=Signal(), x=Signal(range(W)), y=Signal(range(H)), box=Signal(range(NB)))
+        m.d.sync += [i1["v"].eq(issue), i1["x"].eq(px), i1["y"].eq(py), i1["box"].eq(box)]
         # the geometry registered (I1 -> I1r) before the corner arithmetic
         g = Signal(gl)
         i1r = {n: Signal.like(v, name=f"i1r_{n}") for n, v in i1.items()}
         m.d.sync += [g.eq(g_rd.data)] + [i1r[n].eq(i1[n]) for n in i1]
         i1 = i1r
-        col = Mux(i1["half"], g.x0, g.x1)
 
         def clamp(v, top):
             return Mux(v < -1, -1, Mux(v > top, top, v))
 
-        cx = Signal(signed(10))
+        # the box's four corners: (y1, x1), (y0 - 1, x1), (y1, x0 - 1), (y0 - 1, x0 - 1)
+        cx1, cx0 = Signal(signed(10)), Signal(signed(10))
         cya, cyb = Signal(signed(10)), Signal(signed(10))
-        m.d.comb += [cx.eq(clamp(i1["x"] + col, W - 1)), cya.eq(clamp(i1["y"] + g.y1, H - 1)),
-                     cyb.eq(clamp(i1["y"] + g.y0, H - 1))]
-        i2 = dict(v=Signal(), box=Signal(range(NB)), half=Signal(), area=Signal(gl["area"].shape),
-                  cx=Signal(range(W)), cya=Signal(range(H)), cyb=Signal(range(H)),
-                  za=Signal(), zb=Signal())
-        m.d.sync += [i2["v"].eq(i1["v"]), i2["box"].eq(i1["box"]), i2["half"].eq(i1["half"]),
-                     i2["area"].eq(g.area), i2["cx"].eq(cx[:8]), i2["cya"].eq(cya[:8]),
-                     i2["cyb"].eq(cyb[:8]), i2["za"].eq((cx < 0) | (cya < 0)),
-                     i2["zb"].eq((cx < 0) | (cyb < 0))]
-        addr_a = i2["cya"] * W + i2["cx"]
-        addr_b = i2["cyb"] * W + i2["cx"]
-        # SatStore port A: the build's writes, or the classification's corner reads
+        m.d.comb += [cx1.eq(clamp(i1["x"] + g.x1, W - 1)), cx0.eq(clamp(i1["x"] + g.x0, W - 1)),
+                     cya.eq(clamp(i1["y"] + g.y1, H - 1)), cyb.eq(clamp(i1["y"] + g.y0, H - 1))]
+        i2 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
+                  cx1=Signal(range(W)), cx0=Signal(range(W)), cya=Signal(range(H)),
+                  cyb=Signal(range(H)), z=Signal(4))
+        m.d.sync += [i2["v"].eq(i1["v"]), i2["box"].eq(i1["box"]), i2["area"].eq(g.area),
+                     i2["cx1"].eq(cx1[:8]), i2["cx0"].eq(cx0[:8]), i2["cya"].eq(cya[:8]),
+                     i2["cyb"].eq(cyb[:8]),
+                     i2["z"].eq(Cat((cx1 < 0) | (cya < 0), (cx1 < 0) | (cyb < 0),
+                                    (cx0 < 0) | (cya < 0), (cx0 < 0) | (cyb < 0)))]
+        corner = {"a": (i2["cya"], i2["cx1"]), "b": (i2["cyb"], i2["cx1"]),
+                  "c": (i2["cya"], i2["cx0"]), "d": (i2["cyb"], i2["cx0"])}
+        caddr = {n: y * W + x for n, (y, x) in corner.items()}
+        # SatStore port A: the build's writes, or a corner read; port B: the build's read of
+        # the row above, or a corner read; ports C and D: corner reads
         m.d.comb += [
-            sat.a_addr.eq(Mux(building, bidx, addr_a)), sat.a_wdata.eq(brow + above),
+            sat.a_addr.eq(Mux(building, bidx, caddr["a"])), sat.a_wdata.eq(brow + above),
             sat.a_we.eq(bv & building),
-            sat.b_addr.eq(Mux(building, bi - W, addr_b)),
+            sat.b_addr.eq(Mux(building, bi - W, caddr["b"])),
+            sat.c_addr.eq(caddr["c"]), sat.d_addr.eq(caddr["d"]),
         ]
         # the step's data comes back LATENCY cycles after I2
         dl = [dict(v=Signal(name=f"d{k}_v"), box=Signal(range(NB), name=f"d{k}_box"),
-                   half=Signal(name=f"d{k}_half"), area=Signal(gl["area"].shape,
-                                                              name=f"d{k}_area"),
-                   za=Signal(name=f"d{k}_za"), zb=Signal(name=f"d{k}_zb"))
+                   area=Signal(gl["area"].shape, name=f"d{k}_area"), z=Signal(4, name=f"d{k}_z"))
               for k in range(SatStore.LATENCY)]
         src = i2
         for st in dl:
             m.d.sync += [st[n].eq(src[n]) for n in st]
             src = st
         d = dl[-1]
-        diff = Signal(signed(SB + 1))
-        m.d.comb += diff.eq(Mux(d["za"], 0, sat.a_data) - Mux(d["zb"], 0, sat.b_data))
-        # box sum: step 0 of a box holds A - B at its right column, step 1 subtracts the left
+        # box sum: (A - B) - (C - D), a corner outside the frame (row or column -1) reads 0
+        cv = {n: Mux(d["z"][k], 0, getattr(sat, f"{n}_data")) for k, n in enumerate("abcd")}
+        right, left = Signal(signed(SB + 1)), Signal(signed(SB + 1))
+        m.d.comb += [right.eq(cv["a"] - cv["b"]), left.eq(cv["c"] - cv["d"])]
         s7 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
                   n=Signal(signed(SB + 2)))
-        hold = Signal(signed(SB + 1))
-        with m.If(d["v"] & ~d["half"]):
-            m.d.sync += hold.eq(diff)
-        m.d.sync += [s7["v"].eq(d["v"] & d["half"]), s7["box"].eq(d["box"]),
-                     s7["area"].eq(d["area"]), s7["n"].eq(hold - diff)]
+        m.d.sync += [s7["v"].eq(d["v"]), s7["box"].eq(d["box"]),
+                     s7["area"].eq(d["area"]), s7["n"].eq(right - left)]
         # box result: the pixel's nearness (box 0), or a bin's sum with its layer's thresholds
         # the layer's thresholds: read with the box's last corner data (D), registered at S7
         lay_d = Signal(range(L))
@@ -541,9 +601,14 @@ class PartsTop(wiring.Component):
         m.submodules.parts = parts = Parts(self._tables, p)
         m.submodules.merge = merge = Merge(p)
         m.submodules.keys = keys = KeyPointSums(p)
+        # a register slice after the selection's output pass: the merge's ready (from the
+        # chip's output) no longer reaches the selection's emit pipeline in the same cycle
+        # (the part stage's input, the first pass, takes a beat a cycle while it builds)
+        m.submodules.out_slice = out_slice = SkidBuffer(detect_out_layout(p))
         wiring.connect(m, wiring.flipped(self.i), det.i)
         wiring.connect(m, det.tap, parts.i)
-        wiring.connect(m, det.o, merge.i)
+        wiring.connect(m, det.o, out_slice.i)
+        wiring.connect(m, out_slice.o, merge.i)
         wiring.connect(m, parts.o, merge.labels)
         wiring.connect(m, merge.o, keys.i)
         wiring.connect(m, keys.o, wiring.flipped(self.o))

@@ -14,14 +14,15 @@ from golden.params import DEFAULT, PcnnParams
 
 from .toolchain import BUILD, config_hash, run_tool
 
-__all__ = ["DEVICES", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ",
+__all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ",
            "report_figures"]
 
-#: Fmax (MHz) of each top at 176x144 on the LFE5U-85F (nextpnr seed 1), as last measured with
-#: ``pcnnpose synth --top NAME``; the host's report turns cycles per frame into frames per
-#: second with it. Re-measure after changing a top (docs/chip.md has the history; the "detect"
-#: and "parts" figures predate the two path cuts that took "top" from 71.1 to 75.8 MHz).
-MEASURED_FMAX_MHZ = {"pcnn": 100.15, "detect": 72.7, "parts": 72.1, "top": 75.82}
+#: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
+#: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
+#: frame into frames per second with it. Re-measure after changing a top (docs/chip.md has the
+#: history; the "detect" and "parts" figures predate the path cuts of the whole chip).
+MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
+                     ("top", 2): 75.82, ("top", 4): 71.21}
 
 #: Port bits above which :func:`synthesize` wraps the top in :class:`SummaryShell` (the
 #: CABGA381 package has 365 user pins, some of them taken by configuration).
@@ -103,6 +104,21 @@ def report_figures(report):
             "dsps": used("MULT18X18D"), "fmax_mhz": round(min(clk), 2) if clk else None}
 
 
+class _Ecp5Target:
+    """What ``elaborate(platform)`` sees when ``pcnnpose synth`` builds for an ECP5 without a
+    board: only the family, so that components use the ECP5 primitives they have
+    (``hw.parts.SatStore``). The amaranth-boards platforms of ``pcnnpose bitstream`` say the
+    same."""
+
+    family = "ecp5"
+
+    def __repr__(self):
+        return "ECP5"
+
+
+ECP5 = _Ecp5Target()
+
+
 def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, freq_mhz=100,
                seed=1, out_dir=None, log=print, dp=None, tables=None):
     """Run Yosys ``synth_ecp5`` and nextpnr; return the figures as a dict.
@@ -165,4 +181,4 @@ def _verilog(top, params, dp, tables):
     comp = make_top(top, params, tables=tables, **kw)
     if _port_bits(comp) > MAX_PORT_BITS:
         comp = SummaryShell(comp)
-    return verilog.convert(comp, name=top, emit_src=False)
+    return verilog.convert(comp, name=top, platform=ECP5, emit_src=False)

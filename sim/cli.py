@@ -17,15 +17,15 @@ class UsageError(ValueError):
 
 
 def _params(args):
-    from golden.params import DEFAULT
+    from golden.params import DEFAULT, default_lanes
     kw = {}
     if getattr(args, "width", None) is not None:
         kw["width"] = args.width
     if getattr(args, "height", None) is not None:
         kw["height"] = args.height
-    if getattr(args, "lanes", None) is not None:
-        kw["lanes"] = args.lanes
-    return DEFAULT.replace(**kw) if kw else DEFAULT
+    lanes = getattr(args, "lanes", None)
+    kw["lanes"] = default_lanes(kw.get("width", DEFAULT.width)) if lanes is None else lanes
+    return DEFAULT.replace(**kw)
 
 
 def _write_json(path, obj):
@@ -548,7 +548,8 @@ def _geometry(p):
     p.add_argument("--width", type=int, default=None, help="frame width (default 176)")
     p.add_argument("--height", type=int, default=None, help="frame height (default 144)")
     p.add_argument("--lanes", type=int, default=None, choices=(1, 2, 4),
-                   help="pixels the engine updates per clock (default 2)")
+                   help="pixels the engine updates per clock (default 4 where the width is a "
+                   "multiple of 4 and at least 40, as at 176x144; else 2)")
 
 
 def build_parser():

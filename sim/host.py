@@ -208,12 +208,12 @@ class Report:
 
     @property
     def fmax_mhz(self):
-        """The recorded Fmax of this top (``hw.synth.MEASURED_FMAX_MHZ``), at the frame size it
-        was measured at (176x144); None otherwise."""
+        """The recorded Fmax of this top and lane count (``hw.synth.MEASURED_FMAX_MHZ``), at
+        the frame size it was measured at (176x144); None otherwise."""
         from hw.synth import MEASURED_FMAX_MHZ
         if (self.params.width, self.params.height) != (176, 144):
             return None
-        return MEASURED_FMAX_MHZ.get(self.top)
+        return MEASURED_FMAX_MHZ.get((self.top, self.params.lanes))
 
     def to_json(self):
         n = len(self.frames)

@@ -103,7 +103,7 @@ def model_memory(model: Model):
     return {"leaf_rom_bits": leaf_bits, "geometry_rom_bits": geom_bits,
             "threshold_rom_bits": thr_bits, "total_bytes": (leaf_bits + geom_bits + thr_bits) // 8,
             "leaves": 4 ** L,
-            "ops_per_pixel": {"layers": L, "table_reads": 2 * steps_per_pixel(L),
+            "ops_per_pixel": {"layers": L, "table_reads": 4 * steps_per_pixel(L),
                               "rom_lookups": 1, "compares": 3 * L,
                               "nodes_visited": 4 * L}}
 

@@ -1,6 +1,10 @@
 """The body-part top (detection -> summed-area table -> feature bins -> leaf ROM) against
 golden, bit for bit: every pixel's part and weight, the scale, the cycle count."""
 
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pytest
 from amaranth.sim import Simulator
@@ -87,37 +91,107 @@ def test_parts_top_full_size_demo_clip():
     assert sum(int((f.hw["part"] > 0).sum()) for f in rep.frames) > 5000
 
 
-def test_sat_store_reads_what_was_written_on_both_ports():
-    dut = SatStore(20, 300, bank_depth=64)
-    rng = np.random.default_rng(2)
-    words = rng.integers(0, 1 << 20, 300)
-    order = rng.permutation(300)
-    got = []
+def _sat_program(rng, depth, width, n=600):
+    """Random cycles for :class:`SatStore`: runs of writes (port B reading meanwhile, as the
+    table's build reads the row above) and runs of reads on all four ports."""
+    prog = []
+    while len(prog) < n:
+        write = rng.random() < 0.4
+        for _ in range(int(rng.integers(1, 30))):
+            a, b, c, d = (int(v) for v in rng.integers(0, depth, 4))
+            prog.append((a, int(rng.integers(0, 1 << width)) if write else 0, int(write),
+                         b, c, d))
+    return prog[:n]
+
+
+def _sat_check(prog, outs, depth):
+    """Each read presented in cycle k comes out LATENCY cycles later with every write
+    presented before k (port C is not defined after a writing cycle). Returns reads checked."""
+    mem = [0] * depth
+    checked = 0
+    for k, (a, wd, we, b, c, d) in enumerate(prog):
+        if k + SatStore.LATENCY < len(outs):
+            got = outs[k + SatStore.LATENCY]
+            want = {"a": None if we else mem[a], "b": mem[b], "c": None if we else mem[c],
+                    "d": mem[d]}
+            for n, v in want.items():
+                if v is not None:
+                    assert got[n] == v, f"cycle {k}, port {n}: {got[n]} != {v}"
+                    checked += 1
+        if we:
+            mem[a] = wd
+    return checked
+
+
+@pytest.mark.parametrize("depth, bank_depth", [(300, 64), (2048 + 700, 2048)])
+def test_sat_store_four_ports_behavioural(depth, bank_depth):
+    dut = SatStore(20, depth, bank_depth=bank_depth)
+    prog = _sat_program(np.random.default_rng(2), depth, 20)
+    outs = []
 
     async def bench(ctx):
-        for a in range(300):
-            ctx.set(dut.a_addr, a)
-            ctx.set(dut.a_wdata, int(words[a]))
-            ctx.set(dut.a_we, 1)
+        for a, wd, we, b, c, d in prog:
+            for sig, v in ((dut.a_addr, a), (dut.a_wdata, wd), (dut.a_we, we), (dut.b_addr, b),
+                           (dut.c_addr, c), (dut.d_addr, d)):
+                ctx.set(sig, v)
+            outs.append({n: ctx.get(getattr(dut, f"{n}_data")) for n in "abcd"})
             await ctx.tick()
-        ctx.set(dut.a_we, 0)
-        pend = []
-        for k in range(0, 300, 2):
-            ctx.set(dut.a_addr, int(order[k]))
-            ctx.set(dut.b_addr, int(order[k + 1]))
-            pend.append((int(order[k]), int(order[k + 1])))
-            await ctx.tick()
-            if len(pend) >= SatStore.LATENCY:    # what was presented LATENCY cycles ago
-                a, b = pend[-SatStore.LATENCY]
-                got.append((a, b, ctx.get(dut.a_data), ctx.get(dut.b_data)))
 
     sim = Simulator(dut)
     sim.add_clock(1e-8)
     sim.add_testbench(bench)
     sim.run()
-    assert len(got) > 100
-    for a, b, da, db in got:
-        assert (da, db) == (words[a], words[b])
+    assert _sat_check(prog, outs, depth) > 1000
+
+
+@pytest.mark.skipif(shutil.which("iverilog") is None, reason="needs Icarus Verilog")
+@pytest.mark.parametrize("depth, bank_depth, width", [(2048 + 700, 2048, 23), (1500, 1024, 20)])
+def test_sat_store_four_ports_ecp5_primitives(tmp_path, depth, bank_depth, width):
+    """The ECP5 build's table (DP16KD primitives, x9 and x18 banks) in Icarus with a
+    behavioural DP16KD model (tests/models/dp16kd.v), against the same rule."""
+    from amaranth.back import verilog
+
+    from hw.synth import ECP5
+    dut = SatStore(width, depth, bank_depth=bank_depth)
+    v = verilog.convert(dut, name="sat", platform=ECP5, emit_src=False)
+    assert "DP16KD" in v
+    (tmp_path / "sat.v").write_text(v)
+    prog = _sat_program(np.random.default_rng(3), depth, width)
+    (tmp_path / "prog.hex").write_text("".join(
+        f"{a:05x}{wd:08x}{we:01x}{b:05x}{c:05x}{d:05x}\n" for a, wd, we, b, c, d in prog))
+    n = len(prog)
+    ab = (depth - 1).bit_length()
+    (tmp_path / "tb.v").write_text(f"""
+module tb;
+  reg clk = 0, rst = 0;
+  reg [115:0] prog [0:{n - 1}];
+  integer k = 0, f;
+  wire [115:0] p = prog[k];
+  wire [{width - 1}:0] qa, qb, qc, qd;
+  sat dut(.clk(clk), .rst(rst), .a_addr(p[{96 + ab - 1}:96]), .a_wdata(p[{64 + width - 1}:64]),
+          .a_we(p[60]), .b_addr(p[{40 + ab - 1}:40]), .c_addr(p[{20 + ab - 1}:20]),
+          .d_addr(p[{ab - 1}:0]), .a_data(qa), .b_data(qb), .c_data(qc), .d_data(qd));
+  initial begin
+    $readmemh("prog.hex", prog);
+    f = $fopen("out.txt", "w");
+    for (k = 0; k < {n}; k = k + 1) begin
+      #1 $fwrite(f, "%0d %0d %0d %0d\\n", qa, qb, qc, qd);
+      #4 clk = 1;
+      #5 clk = 0;
+    end
+    $fclose(f);
+    $finish;
+  end
+endmodule
+""")
+    model = Path(__file__).parent / "models" / "dp16kd.v"
+    subprocess.run(["iverilog", "-g2012", "-o", "sim.vvp", "tb.v", "sat.v", str(model)],
+                   cwd=tmp_path, check=True, capture_output=True)
+    subprocess.run(["vvp", "-n", "sim.vvp"], cwd=tmp_path, check=True, capture_output=True)
+    outs = [dict(zip("abcd", map(int, line.split())))
+            for line in (tmp_path / "out.txt").read_text().splitlines()]
+    assert len(outs) == n
+    assert _sat_check(prog, outs, depth) > 1000
 
 
 def test_parts_checks_its_tables():
@@ -128,7 +202,7 @@ def test_parts_checks_its_tables():
         PartsTop(tables, P24, DP.replace(floor=(1, 2)))
     p = Parts(tables, P24)
     p._MustUse__silence = True          # built only to read its step count
-    assert p.steps == 6
+    assert p.steps == 3
 
 
 def test_short_frame_does_not_overwrite_counts_in_use():
