@@ -319,11 +319,10 @@ def sweep_cycles(params=DEFAULT, *, ingest=False):
 
 
 def frame_cycles(sweeps, params=DEFAULT):
-    """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps, one cycle
-    after each to decide, and the output pass (one pixel a cycle plus 6 cycles through the
-    store's read pipeline and the output FIFO, until the last pixel has been taken)."""
-    return (sweep_cycles(params, ingest=True) + 1 + (sweeps - 1) * (sweep_cycles(params) + 1)
-            + params.pixels + 6)
+    """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps and one cycle
+    after each to decide. The output pass (one pixel a cycle) is not in it: it runs beside the
+    next frame's ingest (the frame store's read port is free while the ingest only writes)."""
+    return sweep_cycles(params, ingest=True) + 1 + (sweeps - 1) * (sweep_cycles(params) + 1)
 
 
 @dataclass

@@ -23,7 +23,7 @@ Dataflow of :class:`PartsTop`::
    once (the table's four read ports, :class:`SatStore`): the pixel's own 1x1 box (its
    nearness), then each layer's two bins. A pipeline behind the reads sums the corners,
    compares (one multiply ``n(x) * A`` per ``sil`` bin) and shifts the 2-bit node indices into
-   the leaf address; the leaf ROM gives ``(part, weight)``. A 4-entry output FIFO with
+   the leaf address; the leaf ROM gives ``(part, weight)``. A 1024-entry output FIFO with
    credits: a pixel is only started when its result has room.
 """
 
@@ -54,7 +54,12 @@ from .streams import SkidBuffer
 __all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "sat_bits",
            "FIFO_DEPTH", "DIV_STEPS"]
 
-FIFO_DEPTH = 4
+#: The part labels' output FIFO (one block RAM). The selection's second pass, which the labels
+#: are merged into, passes every pixel before the ROI's first at one a cycle while the
+#: classification already runs: a deep FIFO lets the labels pile up meanwhile instead of the
+#: classification waiting for the pass (with 4 entries the two moved in lockstep and the
+#: selection took about 99k cycles a frame on the demo clip instead of 87k).
+FIFO_DEPTH = 1024
 DIV_STEPS = 8
 
 

@@ -316,10 +316,14 @@ class PcnnEngine(wiring.Component):
        unchanged (until then each sweep restarts them from the pixel index). The engine stops
        after a sweep that changed nothing, or after ``params.max_sweeps`` (``converged`` = 0).
     3. *Output.* One pixel per cycle from the frame store through an output FIFO, then the
-       summary.
+       summary. The output pass runs beside the next frame's ingest: the ingest only writes the
+       store, the output pass only reads it, both in raster order, and the ingest writes a group
+       only after the output pass has read it (it waits otherwise). The next frame's second
+       sweep waits for the output pass to end.
 
-    Busy cycles per frame are ``golden.pcnn.frame_cycles(sweeps)``; the summary's ``cycles``
-    adds the stall cycles, which ``stalls`` counts.
+    Busy cycles per frame are ``golden.pcnn.frame_cycles(sweeps)`` (ingest and sweeps; the
+    output pass overlaps the next frame); the summary's ``cycles`` adds the stall cycles, which
+    ``stalls`` counts (input gaps, and waiting for the previous frame's output pass).
 
     Bad framing (see ``golden.pcnn.split_stream``): beats before a ``first`` are dropped and
     counted; ``last`` before the final pixel, or a ``first`` inside a frame, ends the frame as
@@ -411,7 +415,6 @@ class PcnnEngine(wiring.Component):
         ch_t = Signal()
         ch_l = Signal()
         sweeps = Signal(8)
-        conv = Signal()
         step = Signal(range(last_step + 2))
         fa = Signal(range(Pg))           # real group address fetched this step
         fa1 = Signal(range(Pg))
@@ -437,6 +440,9 @@ class PcnnEngine(wiring.Component):
         sum_valid = Signal()
         sum_data = Signal(pcnn_summary_layout)
         oa = Signal(range(Pg + 1))       # next group to read in the output pass
+        oact = Signal()                  # a frame's output pass runs (beside the next ingest)
+        wok = Signal()                   # the ingest may write: the output pass is ahead
+        fsum = Signal(pcnn_summary_layout)   # the summary of the frame being sent
         more = Signal()                  # oa != Pg
         ov = Signal(LF)                  # output reads in flight, one bit per pipeline stage
         olane = Signal(range(N))         # output: the lane being sent
@@ -710,7 +716,15 @@ class PcnnEngine(wiring.Component):
                          ax.eq(0), ay.eq(0), left.eq(0), right.eq(Wg > 1), top.eq(0),
                          bottom.eq(H > 1), fetch_on.eq(1), a_on.eq(0), at_last.eq(0)]
 
-        m.d.comb += [store.r_addr.eq(fa), store.en.eq(adv)]
+        # the store's read port: the sweeps' fetch, or the output pass of the frame before,
+        # which runs beside the next frame's ingest (that only writes the store). The ingest
+        # writes a group only once the output pass has issued the read of the group three
+        # ahead of it (`wok`, registered: the read address only grows and the write address
+        # grows by at most one a cycle), so nothing is overwritten before it was read.
+        m.d.comb += [store.r_addr.eq(Mux(oact, oa, fa)), store.en.eq(oact | adv)]
+        m.d.sync += wok.eq(~oact | (oa > ca + 3))
+        hold = Signal()
+        m.d.comb += hold.eq(oact & out_valid & ~wok)
 
         with m.FSM(init="INGEST"):
             with m.State("INGEST"):
@@ -718,10 +732,10 @@ class PcnnEngine(wiring.Component):
                 # cycle, into a one-group queue; the sweep steps whenever a group is there, so
                 # the pipeline's enable depends on registers only.
                 m.d.comb += ingest.eq(1)
-                consume = fetch_on & pq_valid
-                m.d.comb += adv.eq(Mux(fetch_on, pq_valid, 1))
+                consume = fetch_on & pq_valid & ~hold
+                m.d.comb += adv.eq(Mux(fetch_on, pq_valid, 1) & ~hold)
                 closing = lane == N - 1
-                can = a_more & (~closing | ~pq_valid | consume)
+                can = a_more & (~closing | ~pq_valid | consume) & ~hold
                 take = Signal()
                 drop = Signal()
                 have = Signal()      # this cycle's pixel is here (taken, or invalid filling)
@@ -739,7 +753,7 @@ class PcnnEngine(wiring.Component):
                 m.d.comb += [
                     fin.r_en.eq(take | drop),
                     in_frame.eq(started | take),
-                    stalled.eq(need & ~fin.r_rdy),
+                    stalled.eq((need & ~fin.r_rdy) | (hold & started)),
                 ]
                 with m.If(consume):
                     m.d.sync += pq_valid.eq(0)
@@ -781,55 +795,59 @@ class PcnnEngine(wiring.Component):
                     m.next = "TURN"
             with m.State("TURN"):
                 m.d.comb += in_frame.eq(1)
-                any_t = ch_t | pend_t
-                done = labels_valid & ~any_t & ~(ch_l | pend_l)
-                m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
-                with m.If(done | (sweeps + 1 == p.max_sweeps)):
-                    m.d.sync += [oa.eq(0), more.eq(1), ov.eq(0), conv.eq(done)]
-                    m.next = "OUTPUT"
+                with m.If(oact):
+                    # the frame before is still being sent: the next sweep (or this frame's
+                    # output pass) needs the store's read port
+                    m.d.comb += stalled.eq(1)
                 with m.Else():
-                    m.d.sync += labels_valid.eq(~any_t)
-                    start_sweep(~fwd)
-                    m.next = "SWEEP"
-            with m.State("OUTPUT"):
-                # Group reads flow through the store's pipeline into the output FIFO; a read is
-                # only issued when the FIFO has room for it and for those in flight, so the FIFO
-                # never overflows and, once full, never runs dry while reads are pending.
-                inflight = ov[0] + ov[1] + ov[2]
-                issue = more & (fout.level + inflight < 8)
-                m.d.comb += [store.r_addr.eq(oa), store.en.eq(1), in_frame.eq(1)]
-                m.d.sync += ov.eq(Cat(issue, ov[:-1]))
-                with m.If(issue):
-                    m.d.sync += [oa.eq(oa + 1), more.eq(oa != Pg - 1)]
-                rg = Signal(res_group)
-                for v in range(N):
-                    m.d.comb += [
-                        rg[v].t.eq(stored[v].t),
-                        rg[v].seg.eq(Mux(stored[v].t == never, p.no_segment, stored[v].lab)),
-                        rg[v].s.eq(stored[v].s),
-                    ]
-                m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rg)]
-                drained = ~more & (inflight == 0) & (fout.level == 0)
-                m.d.comb += stalled.eq((self.o.valid & ~self.o.ready) | (drained & sum_valid))
-                with m.If(drained & ~sum_valid):
-                    m.next = "FINISH"
-            with m.State("FINISH"):
-                # The last result has been taken; publish the summary, reset for the next frame.
-                m.d.sync += [
-                    sum_valid.eq(1),
-                    sum_data.sweeps.eq(sweeps),
-                    sum_data.converged.eq(conv),
-                    sum_data.short.eq(short),
-                    sum_data.long.eq(long_),
-                    sum_data.dropped.eq(dropped),
-                    sum_data.cycles.eq(cycles),
-                    sum_data.stalls.eq(stalls),
-                    started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
-                    cycles.eq(0), stalls.eq(0), sweeps.eq(0), labels_valid.eq(1),
-                    ch_t.eq(0), ch_l.eq(0), lane.eq(0), apos.eq(0), a_more.eq(1),
-                    a_final.eq(P == 1), pq_valid.eq(0),
-                    olane.eq(0), ofirst.eq(1), olast.eq(0), opix.eq(0),
+                    any_t = ch_t | pend_t
+                    done = labels_valid & ~any_t & ~(ch_l | pend_l)
+                    m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
+                    with m.If(done | (sweeps + 1 == p.max_sweeps)):
+                        # the frame is done: its output pass starts, and beside it the next
+                        # frame's ingest; the summary waits for the last result to be taken
+                        m.d.sync += [
+                            oa.eq(0), more.eq(1), ov.eq(0), oact.eq(1),
+                            fsum.sweeps.eq(sweeps + 1),
+                            fsum.converged.eq(done),
+                            fsum.short.eq(short),
+                            fsum.long.eq(long_),
+                            fsum.dropped.eq(dropped),
+                            fsum.cycles.eq(cycles + 1),
+                            fsum.stalls.eq(stalls),
+                            started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
+                            cycles.eq(0), stalls.eq(0), sweeps.eq(0), labels_valid.eq(1),
+                            lane.eq(0), apos.eq(0), a_more.eq(1), a_final.eq(P == 1),
+                            pq_valid.eq(0),
+                        ]
+                        start_sweep(1)
+                        m.next = "INGEST"
+                    with m.Else():
+                        m.d.sync += labels_valid.eq(~any_t)
+                        start_sweep(~fwd)
+                        m.next = "SWEEP"
+
+        # ---- the output pass of the last finished frame. Group reads flow through the store's
+        # pipeline into the output FIFO; a read is only issued when the FIFO has room for it and
+        # for those in flight, so the FIFO never overflows and, once full, never runs dry while
+        # reads are pending. Once the last result has been taken, the summary is published
+        # (when the one before has been taken).
+        with m.If(oact):
+            inflight = ov[0] + ov[1] + ov[2]
+            issue = more & (fout.level + inflight < 8)
+            m.d.sync += ov.eq(Cat(issue, ov[:-1]))
+            with m.If(issue):
+                m.d.sync += [oa.eq(oa + 1), more.eq(oa != Pg - 1)]
+            rg = Signal(res_group)
+            for v in range(N):
+                m.d.comb += [
+                    rg[v].t.eq(stored[v].t),
+                    rg[v].seg.eq(Mux(stored[v].t == never, p.no_segment, stored[v].lab)),
+                    rg[v].s.eq(stored[v].s),
                 ]
-                start_sweep(1)
-                m.next = "INGEST"
+            m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rg)]
+            drained = ~more & (inflight == 0) & (fout.level == 0)
+            with m.If(drained & ~sum_valid):
+                m.d.sync += [sum_valid.eq(1), sum_data.eq(fsum), oact.eq(0),
+                             olane.eq(0), ofirst.eq(1), olast.eq(0), opix.eq(0)]
         return m

@@ -185,7 +185,7 @@ def test_frame_cycles():
     assert pcnn.pipeline_lag(p) == lag
     ingest = p.pixels + lag + 2
     sweep = p.pixels // 2 + lag + 1
-    assert pcnn.frame_cycles(3, p) == ingest + 2 * sweep + p.pixels + 6
+    assert pcnn.frame_cycles(3, p) == ingest + 2 * sweep
 
 
 # ---------------------------------------------------------------- golden: stream framing
