@@ -202,6 +202,14 @@ class Report:
         return (at[-1] - at[0]) / (len(at) - 1)
 
     @property
+    def slowest_interval_cycles(self):
+        """The longest summary-to-summary interval of the run (None as for the steady one)."""
+        at = self.summary_at
+        if not at or len(at) < 2 or len(at) != len(self.frames):
+            return None
+        return max(b - a for a, b in zip(at, at[1:]))
+
+    @property
     def throughput_cycles(self):
         """The frame interval the frames/s figures use: the steady one where known."""
         return self.steady_interval_cycles or self.interval_cycles
@@ -218,7 +226,10 @@ class Report:
     def to_json(self):
         n = len(self.frames)
         fmax = self.fmax_mhz
-        worst = self.cycles_per_frame["total"] if self.frames else 0
+        # the slowest frame: its summary-to-summary interval where known (it includes the
+        # waits between stages), else the busiest stage's cycles of the slowest frame
+        worst = self.slowest_interval_cycles or (self.cycles_per_frame["total"]
+                                                 if self.frames else 0)
         steady = self.steady_interval_cycles
         return {
             "top": self.top,
@@ -234,6 +245,7 @@ class Report:
             "steady_interval_cycles": (round(steady, 1) if steady else None),
             "steady_interval_cycles_per_pixel": (round(steady / self.params.pixels, 3)
                                                  if steady else None),
+            "slowest_interval_cycles": self.slowest_interval_cycles,
             "fmax_mhz": fmax,
             "fps_at_fmax": (round(fmax * 1e6 / self.throughput_cycles, 1)
                             if fmax and self.throughput_cycles else None),
@@ -275,13 +287,14 @@ class Report:
             "",
             f"mismatches: {j['mismatches']} ("
             + ", ".join(f"{k} {v}" for k, v in j["mismatches_by_stage"].items()) + ")",
-            f"cycles per frame (max, the PCNN engine is the bottleneck stage): "
+            f"busiest stage's cycles per frame (max; stalls excluded): "
             f"{j['cycles_per_frame']['total']} = {j['cycles_per_pixel']['total']} cycles/pixel",
             f"sustained interval over the run (every stage overlapped, drain included): "
             f"{j['interval_cycles']} cycles/frame = {j['interval_cycles_per_pixel']} cycles/pixel",
             (f"steady-state interval (first summary to last, fill and drain left out): "
              f"{j['steady_interval_cycles']} cycles/frame = "
-             f"{j['steady_interval_cycles_per_pixel']} cycles/pixel" if j["steady_interval_cycles"]
+             f"{j['steady_interval_cycles_per_pixel']} cycles/pixel; slowest frame "
+             f"{j['slowest_interval_cycles']}" if j["steady_interval_cycles"]
              else "steady-state interval: needs Verilator and at least 2 frames"),
             (f"at the synthesised Fmax of {j['fmax_mhz']} MHz (pcnnpose synth --top {self.top}): "
              f"{j['fps_at_fmax']} frames/s sustained, {j['fps_at_fmax_worst_frame']} at the "

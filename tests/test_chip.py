@@ -103,12 +103,13 @@ def test_steady_interval_leaves_out_fill_and_drain():
     fr = [FrameReport(k, dict.fromkeys(STAGES["top"], 0), {"total": 100}, 1, True, 0, {}, None)
           for k in range(3)]
     rep = Report("verilator", DEFAULT, fr, 1.0, 1.0, 0.0, sim_cycles=900, top="top",
-                 summary_at=[500, 600, 700])
+                 summary_at=[500, 580, 700])
     assert rep.steady_interval_cycles == 100 and rep.interval_cycles == 300
-    assert rep.throughput_cycles == 100
+    assert rep.throughput_cycles == 100 and rep.slowest_interval_cycles == 120
     assert rep.to_json()["steady_interval_cycles_per_pixel"] == round(100 / DEFAULT.pixels, 3)
     rep.summary_at = None   # Icarus and Amaranth backends: the whole-run figure
     assert rep.steady_interval_cycles is None and rep.throughput_cycles == 300
+    assert rep.slowest_interval_cycles is None
 
 
 def test_chip_config_resolves_the_shipped_model():
