@@ -317,8 +317,8 @@ def cmd_soak(args):
           f"{r['max_lost_at_reset']} per reset); no hang")
     hr = [c["harness_max_rss_mb"] for c in r["chunks"]]
     print(f"  memory: harness peak {min(hr)}-{max(hr)} MB per {args.chunk}-frame chunk "
-          f"({'stable' if r['memory_stable'] else 'NOT stable'}), host resident memory grew "
-          f"{r['host_rss_growth_mb']} MB after warm-up; {r['cycles']} cycles in "
+          f"({'stable' if r['memory_stable'] else 'NOT stable'}), host resident memory "
+          f"changed by {r['host_rss_growth_mb']:+} MB after warm-up; {r['cycles']} cycles in "
           f"{r['seconds']} s")
     for f in r["failures"]:
         print(f"  MISMATCH chunk {f['chunk']} segment {f['segment']} frame {f['frame']}: "
