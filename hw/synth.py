@@ -19,8 +19,11 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 
 #: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
 #: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
-#: frame into frames per second with it. Re-measure after changing a top (docs/chip.md has the
-#: history; the "detect" and "parts" figures predate the path cuts of the whole chip).
+#: frame into frames per second with it. Re-measure after changing a top (docs/chip.md 6 has the
+#: history). ``("top", 4)`` is the last four-lane chip that routed: before the register slice,
+#: the four-port table, the PCNN's output overlap and the deep label FIFO; the current chip's
+#: place and route at a 100 (and an 85) MHz target did not converge here (docs/chip.md 6), so
+#: its frames/s are an estimate on that figure.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 71.21}
 

@@ -296,7 +296,8 @@ class Report:
              f"{j['steady_interval_cycles_per_pixel']} cycles/pixel; slowest frame "
              f"{j['slowest_interval_cycles']}" if j["steady_interval_cycles"]
              else "steady-state interval: needs Verilator and at least 2 frames"),
-            (f"at the synthesised Fmax of {j['fmax_mhz']} MHz (pcnnpose synth --top {self.top}): "
+            (f"at the recorded Fmax of {j['fmax_mhz']} MHz (hw.synth.MEASURED_FMAX_MHZ, "
+             f"{self.top}, {self.params.lanes} lanes): "
              f"{j['fps_at_fmax']} frames/s sustained, {j['fps_at_fmax_worst_frame']} at the "
              f"slowest frame" if j["fmax_mhz"] else
              "frames/s at Fmax: no Fmax recorded for this top and frame size"),
