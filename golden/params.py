@@ -131,6 +131,15 @@ def default_lanes(width):
     return 1
 
 
+def command_params(width=None, height=None, lanes=None):
+    """``DEFAULT`` with the given geometry and lanes, the lanes :func:`default_lanes` of the
+    width when not given: the parameters the commands (sim, synth, bitstream, bench, soak) run
+    with."""
+    w = DEFAULT.width if width is None else width
+    h = DEFAULT.height if height is None else height
+    return DEFAULT.replace(width=w, height=h, lanes=default_lanes(w) if lanes is None else lanes)
+
+
 @dataclass(frozen=True)
 class DetectParams:
     """Constants of the detection stage: floor gate, temporal difference (DESIGN.md 3.1) and

@@ -170,9 +170,6 @@ class SatStore(wiring.Component):
         return m
 
 
-DP16KD_BITS = 18 * 1024
-
-
 def dp16kd_bank(m, name, depth, width, addr0, wdata, we, q0, addr1, q1):
     """One copy of a table bank in ECP5 ``DP16KD`` block RAMs (true dual port): port A (address
     ``addr0``) writes ``wdata`` when ``we``, else reads into ``q0``; port B reads ``addr1``

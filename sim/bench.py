@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from golden import pcnn
-from golden.params import DEFAULT, default_lanes
+from golden.params import command_params
 
 from .standin import standin_clip
 
@@ -42,7 +42,7 @@ def run_bench(frames=8, seed=1, log=print, synth_json="build/synth-top.json", tr
     from .cli import demo_clip
     from .dataset import load_clip
     from .evaluate import clip_detect_params
-    p = DEFAULT.replace(lanes=default_lanes(DEFAULT.width))
+    p = command_params()
     clip = load_clip(demo_clip())
     demo = clip.depth[:frames]
     mixed = np.concatenate([demo, standin_clip(frames, p.width, p.height, seed=seed)])

@@ -17,15 +17,9 @@ class UsageError(ValueError):
 
 
 def _params(args):
-    from golden.params import DEFAULT, default_lanes
-    kw = {}
-    if getattr(args, "width", None) is not None:
-        kw["width"] = args.width
-    if getattr(args, "height", None) is not None:
-        kw["height"] = args.height
-    lanes = getattr(args, "lanes", None)
-    kw["lanes"] = default_lanes(kw.get("width", DEFAULT.width)) if lanes is None else lanes
-    return DEFAULT.replace(**kw)
+    from golden.params import command_params
+    return command_params(getattr(args, "width", None), getattr(args, "height", None),
+                          getattr(args, "lanes", None))
 
 
 def _write_json(path, obj):

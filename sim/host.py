@@ -191,23 +191,27 @@ class Report:
         return self.sim_cycles / len(self.frames) if self.frames else 0
 
     @property
-    def steady_interval_cycles(self):
-        """Cycles per frame in the steady state: from the first frame's summary to the last's,
-        over the frames between (the pipeline's fill and the last frame's drain left out; the
-        input is offered as fast as the chip takes it). None without summary times or with
-        fewer than 2 frames."""
+    def summary_gaps(self):
+        """Cycles between consecutive summaries (Verilator's harness records when each came
+        out; the input is offered as fast as the chip takes it). None without summary times
+        or with fewer than 2 frames."""
         at = self.summary_at
         if not at or len(at) < 2 or len(at) != len(self.frames):
             return None
-        return (at[-1] - at[0]) / (len(at) - 1)
+        return [b - a for a, b in zip(at, at[1:])]
+
+    @property
+    def steady_interval_cycles(self):
+        """Cycles per frame in the steady state: from the first frame's summary to the last's,
+        over the frames between (the pipeline's fill and the last frame's drain left out)."""
+        gaps = self.summary_gaps
+        return sum(gaps) / len(gaps) if gaps else None
 
     @property
     def slowest_interval_cycles(self):
-        """The longest summary-to-summary interval of the run (None as for the steady one)."""
-        at = self.summary_at
-        if not at or len(at) < 2 or len(at) != len(self.frames):
-            return None
-        return max(b - a for a, b in zip(at, at[1:]))
+        """The longest summary-to-summary interval of the run."""
+        gaps = self.summary_gaps
+        return max(gaps) if gaps else None
 
     @property
     def throughput_cycles(self):

@@ -100,12 +100,12 @@ def run_soak(frames=1000, *, params=None, dp=None, tables=None, scenes=None, see
              in_gap=0.2, out_stall=0.3, sum_stall=0.3, bad=0.08, resets=0.03, log=print):
     """Run the soak; returns its report (a dict). ``scenes``: the frames to cycle (default:
     the stand-in scene, 16 frames)."""
-    from golden.params import DEFAULT, default_lanes
+    from golden.params import command_params
     from hw.vsim import VerilatorSim, timeout_cycles
 
     from .cli import nominal_detect_params
     from .standin import standin_clip
-    p = params or DEFAULT.replace(lanes=default_lanes(DEFAULT.width))
+    p = params or command_params()
     dp = dp or nominal_detect_params(p)
     cfg = ChipConfig(p, dp, tables).resolved()
     if scenes is None:
