@@ -70,6 +70,31 @@ def save_clip(path, data: dict, meta: dict) -> Path:
     return path
 
 
+def clip_header(path) -> tuple[dict, set]:
+    """``(meta, field names)`` of a clip ``.npz`` without reading its frames."""
+    path = Path(path)
+    if not path.is_file():
+        raise ClipError(f"{path}: no such clip file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            names = set(z.files)
+            missing = [k for k in REQUIRED if k not in names]
+            if missing:
+                raise ClipError(f"{path}: not a clip file (missing {', '.join(missing)})")
+            raw = z["meta"]
+    except ClipError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise ClipError(f"{path}: not a readable .npz clip ({e})") from None
+    try:
+        meta = json.loads(str(raw))
+    except json.JSONDecodeError as e:
+        raise ClipError(f"{path}: meta is not JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise ClipError(f"{path}: meta is not a JSON object")
+    return meta, names
+
+
 def load_clip(path) -> Clip:
     """Read a clip ``.npz`` or a folder of 16-bit PNG depth images (sorted by name)."""
     path = Path(path)
@@ -287,5 +312,5 @@ def build_specs(preset: str, seed: int, mocap: str | None, clips: int | None,
     raise ValueError(f"render: unknown preset {preset!r} (demo or paper)")
 
 
-__all__ = ["Clip", "ClipError", "load_clip", "save_clip", "write_clip", "build_specs",
-           "PAPER_LEAD_IN", "default_mocap_dir"]
+__all__ = ["Clip", "ClipError", "clip_header", "load_clip", "save_clip", "write_clip",
+           "build_specs", "PAPER_LEAD_IN", "default_mocap_dir"]

@@ -23,13 +23,14 @@ every clip of the chosen split; the person mask of each frame is compared with t
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from golden.floor import FLOOR_MM
 
-__all__ = ["IOU_FOUND", "MIN_PERSON", "DISTANCE_BANDS", "clip_paths", "Counts",
+__all__ = ["IOU_FOUND", "MIN_PERSON", "DISTANCE_BANDS", "clip_paths", "ClipSet", "Counts",
            "detection_eval", "segmentations"]
 
 IOU_FOUND = 0.5
@@ -37,9 +38,33 @@ MIN_PERSON = 50
 DISTANCE_BANDS = (("<2.5m", 0, 2500), ("2.5-3.5m", 2500, 3500), (">=3.5m", 3500, 1 << 16))
 
 
-def clip_paths(data: str | Path, split: str | None):
-    """The clips of folder ``data`` (or one clip file) whose meta split is ``split`` (None: all)."""
-    from .dataset import load_clip
+class ClipSet(Sequence):
+    """The clips of :func:`clip_paths`: ``(path, Clip)`` items, each clip read from its file when
+    it is reached, so a folder of thousands of clips never has to fit in memory at once."""
+
+    def __init__(self, paths):
+        self.paths = list(paths)
+
+    def __len__(self):
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return ClipSet(self.paths[i])
+        from .dataset import load_clip
+        p = self.paths[i]
+        clip = load_clip(p)
+        if clip.person is None:
+            raise ValueError(f"eval: {p} has no ground truth (person map); render it with "
+                             "pcnnpose render")
+        return p, clip
+
+
+def clip_paths(data: str | Path, split: str | None) -> ClipSet:
+    """The clips of folder ``data`` (or one clip file) whose meta split is ``split`` (None: all),
+    as a :class:`ClipSet` (the split and the ground truth are checked from each file's meta and
+    field names; the frames are read only when a clip is reached)."""
+    from .dataset import clip_header
     data = Path(data)
     if data.is_file():
         paths = [data]
@@ -51,15 +76,15 @@ def clip_paths(data: str | Path, split: str | None):
         raise ValueError(f"eval: {data} is neither a clip file nor a folder")
     out = []
     for p in paths:
-        clip = load_clip(p)
-        if clip.person is None:
+        meta, fields = clip_header(p)
+        if "person" not in fields:
             raise ValueError(f"eval: {p} has no ground truth (person map); render it with "
                              "pcnnpose render")
-        if split is None or clip.meta.get("split") == split:
-            out.append((p, clip))
+        if split is None or meta.get("split") == split:
+            out.append(p)
     if not out:
         raise ValueError(f"eval: no clips of split {split!r} in {data}")
-    return out
+    return ClipSet(out)
 
 
 class Counts:

@@ -27,7 +27,8 @@ from golden.params import DEFAULT
 from golden.pcnn import stimulus
 from golden.tree import N_PARTS, PART_NAMES, Model, classify
 
-__all__ = ["VISIBLE_PIXELS", "HIT_M", "ClipPose", "clip_pose", "clip_poses", "camera_of",
+__all__ = ["VISIBLE_PIXELS", "HIT_M", "ClipPose", "ClipTruth", "clip_pose", "clip_poses",
+           "camera_of", "visible", "person_seen",
            "joints_eval", "surface_offsets", "posture_data", "posture_eval"]
 
 VISIBLE_PIXELS = 10
@@ -109,9 +110,46 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
 
 def visible(clip, k):
     """(15,) bool: which joints are visible in frame ``k`` (``VISIBLE_PIXELS``)."""
+    if isinstance(clip, ClipTruth):
+        return clip.visible[k]
     lab = np.where(clip.depth[k] > 0, clip.parts[k], 0)
     counts = np.bincount(lab.ravel(), minlength=N_PARTS + 1)[1:]
     return counts >= VISIBLE_PIXELS
+
+
+def person_seen(clip, k):
+    """Whether the camera sees the person in frame ``k``: ``SEEN_PIXELS`` valid true pixels."""
+    if isinstance(clip, ClipTruth):
+        return bool(clip.seen[k])
+    return int((clip.person[k] & (clip.depth[k] > 0)).sum()) >= SEEN_PIXELS
+
+
+@dataclass
+class ClipTruth:
+    """What the joint and posture evaluations need of a clip's ground truth, without its
+    frames (:func:`clip_poses` keeps these, so thousands of clips fit in memory): the joints
+    (T, 15, 3), per frame which joints are visible and whether the person is seen, the
+    posture labels and the intrinsics. ``parts`` is True when the clip had a part map."""
+
+    joints: np.ndarray | None
+    visible: np.ndarray | None
+    seen: np.ndarray | None
+    posture: np.ndarray | None
+    intrinsics: object
+    frames: int
+    parts: bool = True
+
+    @classmethod
+    def of(cls, clip):
+        T = clip.frames
+        vis = seen = None
+        if clip.parts is not None:
+            vis = np.stack([visible(clip, k) for k in range(T)])
+        if clip.person is not None:
+            seen = np.array([person_seen(clip, k) for k in range(T)], dtype=bool)
+        return cls(clip.joints, vis, seen,
+                   None if clip.posture is None else np.asarray(clip.posture),
+                   clip.intrinsics, T, parts=True if clip.parts is not None else None)
 
 
 def _ap(conf, hit, n_visible):
@@ -179,7 +217,8 @@ def surface_offsets(clips, params=DEFAULT):
 
 def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progress=False,
                labels="tree"):
-    """[(clip, ClipPose)] for ``clips`` [(path, Clip)]. ``labels="truth"``: the clips' true
+    """[(ClipTruth, ClipPose)] for ``clips`` [(path, Clip)] (each clip's frames are dropped once
+    its key points are computed). ``labels="truth"``: the clips' true
     part labels instead of the tree's (the key-point method alone; ``roi`` is then moot)."""
     if labels not in ("tree", "truth"):
         raise ValueError(f"labels must be 'tree' or 'truth', not {labels!r}")
@@ -197,7 +236,7 @@ def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progre
         pose = clip_pose(clip, model, roi, params, dp,
                          parts=clip.parts if labels == "truth" else None)
         pose.name = str(path)
-        out.append((clip, pose))
+        out.append((ClipTruth.of(clip), pose))
     return out
 
 
@@ -225,8 +264,7 @@ def posture_eval(items, pmodel, alarm=None):
             raise ValueError("posture needs clips with posture labels")
         y.extend(np.asarray(clip.posture)[pose.lead_in:])
         pred.extend(postures(pmodel, pose.world, pose.conf, pose.fps)[pose.lead_in:])
-        seen.extend((clip.person[k] & (clip.depth[k] > 0)).sum() >= SEEN_PIXELS
-                    for k in range(pose.lead_in, clip.frames))
+        seen.extend(person_seen(clip, k) for k in range(pose.lead_in, clip.frames))
     y, pred, seen = np.asarray(y), np.asarray(pred), np.asarray(seen, dtype=bool)
     cols = POSTURES + (NO_PERSON,)
     conf = np.zeros((len(POSTURES), len(cols)), dtype=np.int64)

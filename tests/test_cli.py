@@ -228,3 +228,35 @@ def test_host_rejects_bad_frames():
         host.run([np.full((6, 16), np.nan)])
     with pytest.raises(FrameError, match="shape"):
         host.run([np.zeros((16, 6), dtype=np.uint16)])
+
+
+def test_eval_reads_each_clip_only_when_it_is_reached(tmp_path, monkeypatch):
+    """``clip_paths`` picks the split from each file's meta without reading frames, and the pose
+    evaluations keep a clip's ground truth, not its frames: a folder of thousands of clips must
+    not have to fit in memory (1500 paper-preset clips are ~18 GB of frames)."""
+    import sim.dataset
+    from golden.tree import Model
+    from sim.evaluate import ClipSet, clip_paths
+    from sim.pose_eval import ClipTruth, clip_poses, joints_eval, posture_eval
+    from sim.posture import PostureModel
+    data = _tiny_paper(tmp_path)
+    loads = []
+    real = sim.dataset.load_clip
+    monkeypatch.setattr(sim.dataset, "load_clip", lambda p: loads.append(p) or real(p))
+    test = clip_paths(data, "test")
+    assert isinstance(test, ClipSet) and len(test) == 1 and loads == []
+    every = clip_paths(data, None)
+    assert len(every) == 4 and loads == []
+    items = clip_poses(every, Model.load())
+    assert len(loads) == 4 and all(isinstance(t, ClipTruth) for t, _ in items)
+    assert all(not hasattr(t, "depth") for t, _ in items)
+    # the figures are those of the whole clips
+    whole = [(real(p), pose) for p, (_, pose) in zip(every.paths, items)]
+    assert joints_eval(items) == joints_eval(whole)
+    pm = PostureModel.load()
+    assert posture_eval(items, pm) == posture_eval(whole, pm)
+    # a file without ground truth is still refused up front, with a clear message
+    np.savez(data / "zz.npz", depth=np.zeros((1, 16, 24), np.uint16),
+             meta=np.array(json.dumps({"split": "test"})))
+    with pytest.raises(ValueError, match="no ground truth"):
+        clip_paths(data, "test")
