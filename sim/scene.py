@@ -186,6 +186,10 @@ class Scene:
     posture: np.ndarray
 
 
+#: The least distance (m) between any joint of the person and a wall, over the whole clip.
+WALL_CLEARANCE_M = 0.3
+
+
 def _place_person(motion: Motion, camera: Camera, rng, facing: str, target: float | None):
     """Yaw and offset putting the hips 1.5-4.5 m in front of the camera and, as far as the
     motion allows, every joint inside the image."""
@@ -246,8 +250,13 @@ def build_scene(spec: ClipSpec, mocap_dir: Path | None, n_frames: int) -> Scene:
     joints = motion.joints @ rot3.T + np.array([px, py, 0.0])
     # Living rooms and wards: the back wall 0.8-2.5 m behind the person, so it is usually within
     # the 5 m range and sometimes beyond it (then invalid, as on the real camera's far wall).
-    room = Room(half_width=float(rng.uniform(1.8, 3.2)),
-                back=float(min(py + rng.uniform(0.8, 2.5), 6.5)), behind=0.4,
+    # The room holds the whole motion: a walk or a travelling motion-capture root never passes
+    # through a wall (it did in 6 % of the paper preset's clips, and vanished into it).
+    half_width = float(rng.uniform(1.8, 3.2))
+    back = float(min(py + rng.uniform(0.8, 2.5), 6.5))
+    room = Room(half_width=max(half_width, float(np.abs(joints[..., 0]).max()) + WALL_CLEARANCE_M),
+                back=max(back, float(joints[..., 1].max()) + WALL_CLEARANCE_M),
+                behind=max(0.4, WALL_CLEARANCE_M - float(joints[..., 1].min())),
                 ceiling=float(rng.uniform(2.5, 3.0)),
                 albedo_floor=float(rng.uniform(0.2, 0.6)),
                 albedo_walls=float(rng.uniform(0.5, 0.9)))

@@ -126,3 +126,20 @@ def test_moved_furniture_and_second_mover_move():
 def test_bench_render_reports_speed():
     out = bench_render(n_frames=2, seed=1)
     assert out["render_frames_per_s"] > 0 and out["render_frames"] == 2
+
+
+def test_the_person_stays_inside_the_room():
+    """Every joint of every frame stays WALL_CLEARANCE_M inside the walls and below the ceiling,
+    for the paper preset's 150 scenes (10 of them walked through a wall before the room was
+    fitted around the motion: the person vanished into it, like a fall)."""
+    from sim.dataset import build_specs
+    from sim.scene import WALL_CLEARANCE_M, build_scene
+    specs, mocap = build_specs("paper", 0, None, None, None)
+    assert len(specs) == 150
+    for i, spec in enumerate(specs):
+        sc = build_scene(spec, mocap, spec.frames)
+        j, room = sc.person_joints, sc.room
+        assert np.abs(j[..., 0]).max() <= room.half_width - WALL_CLEARANCE_M + 1e-9, i
+        assert j[..., 1].max() <= room.back - WALL_CLEARANCE_M + 1e-9, i
+        assert j[..., 1].min() >= WALL_CLEARANCE_M - room.behind - 1e-9, i
+        assert j[..., 2].max() < room.ceiling, i
