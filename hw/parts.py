@@ -607,11 +607,16 @@ class PartsTop(wiring.Component):
         # chip's output) no longer reaches the selection's emit pipeline in the same cycle
         # (the part stage's input, the first pass, takes a beat a cycle while it builds)
         m.submodules.out_slice = out_slice = SkidBuffer(detect_out_layout(p))
+        # and one after the label FIFO: its block-RAM read data (no output register) reached
+        # the merge and the key-point multipliers in the same cycle, and the merge's ready the
+        # FIFO's read enable; both were the chip's slowest paths (docs/chip.md 6)
+        m.submodules.label_slice = label_slice = SkidBuffer(part_label_layout)
         wiring.connect(m, wiring.flipped(self.i), det.i)
         wiring.connect(m, det.tap, parts.i)
         wiring.connect(m, det.o, out_slice.i)
         wiring.connect(m, out_slice.o, merge.i)
-        wiring.connect(m, parts.o, merge.labels)
+        wiring.connect(m, parts.o, label_slice.i)
+        wiring.connect(m, label_slice.o, merge.labels)
         wiring.connect(m, merge.o, keys.i)
         wiring.connect(m, keys.o, wiring.flipped(self.o))
         # one summary per frame: all three parts, when all are there
