@@ -33,7 +33,7 @@ from .params import DEFAULT, PcnnParams
 
 __all__ = ["PART_NAMES", "N_PARTS", "WEIGHT_BITS", "MAX_LAYERS", "FORMAT", "ModelError", "Model",
            "Tables", "PartsResult", "classify", "leaf_tables", "default_model_path",
-           "FRAME_CYCLES", "PIPE_CYCLES", "steps_per_pixel", "parts_cycles"]
+           "FRAME_CYCLES", "PIPE_CYCLES", "READ_AHEAD", "steps_per_pixel", "parts_cycles"]
 
 PART_NAMES = ("head", "neck", "torso", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow",
               "l_hand", "r_hand", "l_hip", "r_hip", "l_knee", "r_knee", "l_foot", "r_foot")
@@ -242,10 +242,15 @@ def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT, bucket=N
 #: pipeline and 1 to leave it, 8 divider steps, 1 to load the scale's ROM bases, 1 to find the
 #: scan done.
 FRAME_CYCLES = 15
-#: A frame with a ROI: the last pixel's results need 11 more cycles (geometry ROM, corners,
-#: table reads, box sum, compare, leaf ROM) to reach the output FIFO, overlapped with the scan
-#: of the bounding box's pixels after it.
-PIPE_CYCLES = 11
+#: A frame with a ROI: the cycles the frame's end waits beyond the ROI pixels' steps for the
+#: last pixel's results (geometry ROM, corners, table reads, box sum, compare, leaf ROM, into
+#: the output FIFO) and for the ROI map's read pipeline to fill once; the scan of the bounding
+#: box's pixels after the last ROI pixel overlaps them.
+PIPE_CYCLES = 14
+#: The ROI map's read pipeline: a pixel's bit is decided three cycles after its read is issued
+#: (filled at the scan's start, emptied at its end, refilled during each ROI pixel's last three
+#: steps, so it costs no cycles per ROI pixel).
+READ_AHEAD = 3
 
 
 def steps_per_pixel(n_layers):
@@ -257,12 +262,12 @@ def steps_per_pixel(n_layers):
 def parts_cycles(res: PartsResult, n_layers, params: PcnnParams = DEFAULT):
     """Busy cycles of the hardware's part stage for one frame (``p_cycles - p_stalls``): one
     per pixel while building the table, :data:`FRAME_CYCLES`, one per pixel of the ROI's
-    bounding box scanned, per ROI pixel two more (the ROI map is read two cycles ahead of the
-    decision: one to start the pixel, one to refill the read dropped by the start) and
-    :func:`steps_per_pixel`, and what is left of the last pixel's :data:`PIPE_CYCLES` when the
-    scan ends (at least the two cycles that empty the ROI map's read pipeline)."""
+    bounding box scanned, per ROI pixel :func:`steps_per_pixel` more (the ROI map's read
+    pipeline, dropped when a pixel starts, is refilled during its last steps), and what is
+    left of :data:`PIPE_CYCLES` when the scan ends (at least :data:`READ_AHEAD`: the read
+    pipeline filled at the scan's start)."""
     c = params.pixels + FRAME_CYCLES
     if res.roi_pixels:
-        c += (res.bbox_pixels + res.roi_pixels * (steps_per_pixel(n_layers) + 2)
-              + max(2, PIPE_CYCLES - res.tail_pixels))
+        c += (res.bbox_pixels + res.roi_pixels * steps_per_pixel(n_layers)
+              + max(READ_AHEAD, PIPE_CYCLES - res.tail_pixels))
     return c

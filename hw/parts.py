@@ -335,10 +335,17 @@ class Parts(wiring.Component):
         gbase = Signal(range(SCALES * NB))
         tbase = Signal(range(SCALES * L))
         sx, sy, sa = Signal(range(W)), Signal(range(H + 1)), Signal(range(P + W + 1))
-        # the ROI map is read two cycles ahead of the decision: R1 = the read in flight, R2 = its
-        # bit registered (the block RAM's slow clock-to-output meets no logic)
+        # the ROI map is read three cycles ahead of the decision (Q): R1 = the read in flight,
+        # R2 = its bit registered, Q = registered again. The block RAM's slow clock-to-output
+        # meets no logic, and R2 may sit next to the block RAM, Q next to the sequencer: with
+        # 206 of 208 block RAMs used, the ROI map's can be far from it (the chip's slowest
+        # path at one register, docs/chip.md 6). The last three cycles of a pixel's steps
+        # refill R1, R2 and Q, so the deeper read costs no cycles per ROI pixel.
         rx, ry, ra = Signal(range(W)), Signal(range(H)), Signal(range(P))
         rv = Signal()
+        r2x, r2y, r2a = Signal(range(W)), Signal(range(H)), Signal(range(P))
+        r2v = Signal()
+        r2bit = Signal()
         qx, qy, qa = Signal(range(W)), Signal(range(H)), Signal(range(P))
         qv = Signal()
         qbit = Signal()
@@ -360,6 +367,17 @@ class Parts(wiring.Component):
             at_end = x == xmax
             return [sx.eq(Mux(at_end, xmin, x + 1)), sy.eq(Mux(at_end, y + 1, y)),
                     sa.eq(Mux(at_end, a + W - (xmax - xmin), a + 1))]
+
+        def shift():
+            # the read pipeline moves one place: R2 -> Q, R1 -> R2, the scan's next pixel -> R1
+            m.d.sync += [qx.eq(r2x), qy.eq(r2y), qa.eq(r2a), qv.eq(r2v), qbit.eq(r2bit),
+                         r2x.eq(rx), r2y.eq(ry), r2a.eq(ra), r2v.eq(rv),
+                         r2bit.eq(roi_rd.data)]
+            with m.If(~scan_done):
+                m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
+                m.d.sync += advance(sx, sy, sa)
+            with m.Else():
+                m.d.sync += rv.eq(0)
 
         # the ROI map: the scan's next address, or R1's again while a ROI pixel waits (its data
         # must still be there when the scan moves on)
@@ -476,8 +494,8 @@ class Parts(wiring.Component):
         # and the pipeline done, with results still waiting to be taken
         m.d.comb += stalled.eq(((state == BUILD) & ~self.i.valid)
                                | ((state == SCAN) & seen & ~can_start)
-                               | ((state == SCAN) & scan_done & ~rv & ~qv & (inflight == 0)
-                                  & (fifo.level != 0)))
+                               | ((state == SCAN) & scan_done & ~rv & ~r2v & ~qv
+                                  & (inflight == 0) & (fifo.level != 0)))
         pipe_busy = Cat(*[st[0] for st in pipe]).any()
         with m.Switch(state):
             with m.Case(BUILD):
@@ -501,30 +519,29 @@ class Parts(wiring.Component):
                 k = Mux(count == 0, 0, quo >> 2)
                 m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
                              sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
-                             sa.eq(ymin * W + xmin), rv.eq(0), qv.eq(0), state.eq(SCAN)]
+                             sa.eq(ymin * W + xmin), rv.eq(0), r2v.eq(0), qv.eq(0),
+                             state.eq(SCAN)]
             with m.Case(SCAN):
                 with m.If(start):
-                    # the read in flight (R1) is dropped: the scan resumes after this pixel
-                    m.d.sync += [px.eq(qx), py.eq(qy), j.eq(0), rv.eq(0), qv.eq(0),
+                    # the reads in flight (R1, R2) are dropped: the scan resumes after this
+                    # pixel, refilled during its last steps
+                    m.d.sync += [px.eq(qx), py.eq(qy), j.eq(0), rv.eq(0), r2v.eq(0), qv.eq(0),
                                  state.eq(STEP)]
                     m.d.sync += advance(qx, qy, qa)
                 with m.Elif(~seen):
-                    m.d.sync += [qx.eq(rx), qy.eq(ry), qa.eq(ra), qv.eq(rv),
-                                 qbit.eq(roi_rd.data)]
-                    with m.If(~scan_done):
-                        m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
-                        m.d.sync += advance(sx, sy, sa)
-                    with m.Else():
-                        m.d.sync += rv.eq(0)
-                        with m.If(~rv & ~qv & (inflight == 0) & (fifo.level == 0) & ~start):
-                            m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
-                            m.d.sync += [sum_data.bucket.eq(bucket),
-                                         sum_data.roi_pixels.eq(count),
-                                         sum_data.near_sum.eq(nsum),
-                                         sum_data.p_cycles.eq(cycles + 1),
-                                         sum_data.p_stalls.eq(stalls)]
+                    shift()
+                    with m.If(scan_done & ~rv & ~r2v & ~qv & (inflight == 0)
+                              & (fifo.level == 0) & ~start):
+                        m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
+                        m.d.sync += [sum_data.bucket.eq(bucket),
+                                     sum_data.roi_pixels.eq(count),
+                                     sum_data.near_sum.eq(nsum),
+                                     sum_data.p_cycles.eq(cycles + 1),
+                                     sum_data.p_stalls.eq(stalls)]
             with m.Case(STEP):
                 m.d.sync += j.eq(j + 1)
+                with m.If(j >= self.steps - 3):
+                    shift()
                 with m.If(j == self.steps - 1):
                     m.d.sync += state.eq(SCAN)
             with m.Case(SUM):

@@ -96,11 +96,13 @@ def random_frames(rng, n, h, w, invalid=0.08):
 
 
 def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=None,
-                 block_mm=1500):
+                 block_mm=1500, arm=0):
     """A near block moving right in front of a noisy wall, over a sloping "floor" band at the
     bottom, with invalid pixels sprinkled in: every detection case in a few frames (arrivals,
     uncovered wall, flicker of validity, floor contact). The block stops moving from frame
-    ``still_from`` on (a person who stands still)."""
+    ``still_from`` on (a person who stands still). ``arm``: the block's top two rows reach that
+    many pixels to the right (an arm held out: many bounding-box pixels after the last one of
+    the block)."""
     rng = np.random.default_rng(seed)
     out = []
     for k in range(n):
@@ -110,6 +112,8 @@ def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=
         x0 = 2 + step * kk
         d[2:h - floor_rows + 1, x0:x0 + 5] = block_mm + rng.integers(-10, 10,
                                                                      (h - floor_rows - 1, 5))
+        if arm:
+            d[2:4, x0:x0 + arm] = block_mm + rng.integers(-10, 10, (2, min(arm, w - x0)))
         d[rng.random((h, w)) < holes] = 0
         out.append(d.astype(np.uint16))
     return out

@@ -15,7 +15,7 @@ from test_parts_golden import random_model
 from golden.features import nominal_focal
 from golden.params import DEFAULT, DETECT_DEFAULT
 from golden.select import detect_stream, gate
-from golden.tree import Model, classify
+from golden.tree import PIPE_CYCLES, READ_AHEAD, Model, classify
 from hw.parts import Parts, PartsTop, SatStore
 from hw.vsim import VerilatorSim
 from sim.host import Host, beats_of, frame_mismatches, split_results
@@ -59,6 +59,20 @@ def test_parts_top_verilator_many_frames_with_stalls():
     out, sums, _ = sim.run(d, f, l, len(frames), in_gap=0.25, out_stall=0.35, sum_stall=0.3,
                            seed=8)
     assert check(split_results(out, sums, P24), d, f, l, P24, DP, tables) > 500
+
+
+def test_parts_cycles_long_tail_amaranth():
+    """An arm held out: the scan goes on well past the last ROI pixel, so the frame's end waits
+    only for the ROI map's read pipeline (``READ_AHEAD``), not for the last pixel's results."""
+    model = random_model(2, np.random.default_rng(3))
+    tables = model.tables(*nominal_focal(P24), P24)
+    frames = mover_frames(12, 24, 3, 3, arm=17)
+    d, f, l = beats_of(frames)
+    out, sums, _ = AmaranthSim("parts", P24, dp=DP, tables=tables).run(d, f, l, len(frames))
+    check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
+    tails = [classify(gate(fr.depth, DP), s.mask, tables, P24).tail_pixels
+             for fr, _, s in zip(*detect_stream(d, f, l, P24, DP))]
+    assert max(tails) > PIPE_CYCLES - READ_AHEAD
 
 
 def test_host_catches_a_wrong_model():
