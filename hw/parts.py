@@ -636,16 +636,22 @@ class PartsTop(wiring.Component):
         wiring.connect(m, label_slice.o, merge.labels)
         wiring.connect(m, merge.o, keys.i)
         wiring.connect(m, keys.o, wiring.flipped(self.o))
-        # one summary per frame: all three parts, when all are there
+        # one summary per frame: all three parts, when all are there. The three are told it
+        # was taken one cycle later, from a register (their valids hold until then): the
+        # downstream ready no longer runs through the join into every stage's end-of-frame
+        # logic in one cycle (a slowest path of the chip, docs/chip.md 6). A summary a frame
+        # can spare the cycle.
         all3 = det.summary.valid & parts.summary.valid & keys.summary.valid
+        taken = Signal()
         ds = detect_summary_layout(dp)(det.summary.payload)
         ps = parts_summary_layout(parts.summary.payload)
         ks = keypoint_summary_layout(p)(keys.summary.payload)
         out = parts_top_summary_layout(dp, p)(self.summary.payload)
-        m.d.comb += [self.summary.valid.eq(all3),
-                     det.summary.ready.eq(self.summary.ready & all3),
-                     parts.summary.ready.eq(self.summary.ready & all3),
-                     keys.summary.ready.eq(self.summary.ready & all3)]
+        m.d.comb += [self.summary.valid.eq(all3 & ~taken),
+                     det.summary.ready.eq(taken),
+                     parts.summary.ready.eq(taken),
+                     keys.summary.ready.eq(taken)]
+        m.d.sync += taken.eq(self.summary.valid & self.summary.ready)
         m.d.comb += [out[name].eq(ds[name]) for name, _ in detect_summary_layout(dp)]
         m.d.comb += [out[name].eq(ps[name]) for name, _ in parts_summary_layout]
         m.d.comb += [out[name].eq(ks[name]) for name, _ in keypoint_summary_layout(p)]
