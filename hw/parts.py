@@ -335,10 +335,17 @@ class Parts(wiring.Component):
         gbase = Signal(range(SCALES * NB))
         tbase = Signal(range(SCALES * L))
         sx, sy, sa = Signal(range(W)), Signal(range(H + 1)), Signal(range(P + W + 1))
-        # the ROI map is read two cycles ahead of the decision: R1 = the read in flight, R2 = its
-        # bit registered (the block RAM's slow clock-to-output meets no logic)
+        # the ROI map is read three cycles ahead of the decision (Q): R1 = the read in flight,
+        # R2 = its bit registered, Q = registered again. The block RAM's slow clock-to-output
+        # meets no logic, and R2 may sit next to the block RAM, Q next to the sequencer: with
+        # 206 of 208 block RAMs used, the ROI map's can be far from it (the chip's slowest
+        # path at one register, docs/chip.md 6). The last three cycles of a pixel's steps
+        # refill R1, R2 and Q, so the deeper read costs no cycles per ROI pixel.
         rx, ry, ra = Signal(range(W)), Signal(range(H)), Signal(range(P))
         rv = Signal()
+        r2x, r2y, r2a = Signal(range(W)), Signal(range(H)), Signal(range(P))
+        r2v = Signal()
+        r2bit = Signal()
         qx, qy, qa = Signal(range(W)), Signal(range(H)), Signal(range(P))
         qv = Signal()
         qbit = Signal()
@@ -360,6 +367,17 @@ class Parts(wiring.Component):
             at_end = x == xmax
             return [sx.eq(Mux(at_end, xmin, x + 1)), sy.eq(Mux(at_end, y + 1, y)),
                     sa.eq(Mux(at_end, a + W - (xmax - xmin), a + 1))]
+
+        def shift():
+            # the read pipeline moves one place: R2 -> Q, R1 -> R2, the scan's next pixel -> R1
+            m.d.sync += [qx.eq(r2x), qy.eq(r2y), qa.eq(r2a), qv.eq(r2v), qbit.eq(r2bit),
+                         r2x.eq(rx), r2y.eq(ry), r2a.eq(ra), r2v.eq(rv),
+                         r2bit.eq(roi_rd.data)]
+            with m.If(~scan_done):
+                m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
+                m.d.sync += advance(sx, sy, sa)
+            with m.Else():
+                m.d.sync += rv.eq(0)
 
         # the ROI map: the scan's next address, or R1's again while a ROI pixel waits (its data
         # must still be there when the scan moves on)
@@ -476,8 +494,8 @@ class Parts(wiring.Component):
         # and the pipeline done, with results still waiting to be taken
         m.d.comb += stalled.eq(((state == BUILD) & ~self.i.valid)
                                | ((state == SCAN) & seen & ~can_start)
-                               | ((state == SCAN) & scan_done & ~rv & ~qv & (inflight == 0)
-                                  & (fifo.level != 0)))
+                               | ((state == SCAN) & scan_done & ~rv & ~r2v & ~qv
+                                  & (inflight == 0) & (fifo.level != 0)))
         pipe_busy = Cat(*[st[0] for st in pipe]).any()
         with m.Switch(state):
             with m.Case(BUILD):
@@ -501,30 +519,29 @@ class Parts(wiring.Component):
                 k = Mux(count == 0, 0, quo >> 2)
                 m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
                              sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
-                             sa.eq(ymin * W + xmin), rv.eq(0), qv.eq(0), state.eq(SCAN)]
+                             sa.eq(ymin * W + xmin), rv.eq(0), r2v.eq(0), qv.eq(0),
+                             state.eq(SCAN)]
             with m.Case(SCAN):
                 with m.If(start):
-                    # the read in flight (R1) is dropped: the scan resumes after this pixel
-                    m.d.sync += [px.eq(qx), py.eq(qy), j.eq(0), rv.eq(0), qv.eq(0),
+                    # the reads in flight (R1, R2) are dropped: the scan resumes after this
+                    # pixel, refilled during its last steps
+                    m.d.sync += [px.eq(qx), py.eq(qy), j.eq(0), rv.eq(0), r2v.eq(0), qv.eq(0),
                                  state.eq(STEP)]
                     m.d.sync += advance(qx, qy, qa)
                 with m.Elif(~seen):
-                    m.d.sync += [qx.eq(rx), qy.eq(ry), qa.eq(ra), qv.eq(rv),
-                                 qbit.eq(roi_rd.data)]
-                    with m.If(~scan_done):
-                        m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
-                        m.d.sync += advance(sx, sy, sa)
-                    with m.Else():
-                        m.d.sync += rv.eq(0)
-                        with m.If(~rv & ~qv & (inflight == 0) & (fifo.level == 0) & ~start):
-                            m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
-                            m.d.sync += [sum_data.bucket.eq(bucket),
-                                         sum_data.roi_pixels.eq(count),
-                                         sum_data.near_sum.eq(nsum),
-                                         sum_data.p_cycles.eq(cycles + 1),
-                                         sum_data.p_stalls.eq(stalls)]
+                    shift()
+                    with m.If(scan_done & ~rv & ~r2v & ~qv & (inflight == 0)
+                              & (fifo.level == 0) & ~start):
+                        m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
+                        m.d.sync += [sum_data.bucket.eq(bucket),
+                                     sum_data.roi_pixels.eq(count),
+                                     sum_data.near_sum.eq(nsum),
+                                     sum_data.p_cycles.eq(cycles + 1),
+                                     sum_data.p_stalls.eq(stalls)]
             with m.Case(STEP):
                 m.d.sync += j.eq(j + 1)
+                with m.If(j >= self.steps - 3):
+                    shift()
                 with m.If(j == self.steps - 1):
                     m.d.sync += state.eq(SCAN)
             with m.Case(SUM):
@@ -607,23 +624,34 @@ class PartsTop(wiring.Component):
         # chip's output) no longer reaches the selection's emit pipeline in the same cycle
         # (the part stage's input, the first pass, takes a beat a cycle while it builds)
         m.submodules.out_slice = out_slice = SkidBuffer(detect_out_layout(p))
+        # and one after the label FIFO: its block-RAM read data (no output register) reached
+        # the merge and the key-point multipliers in the same cycle, and the merge's ready the
+        # FIFO's read enable; both were the chip's slowest paths (docs/chip.md 6)
+        m.submodules.label_slice = label_slice = SkidBuffer(part_label_layout)
         wiring.connect(m, wiring.flipped(self.i), det.i)
         wiring.connect(m, det.tap, parts.i)
         wiring.connect(m, det.o, out_slice.i)
         wiring.connect(m, out_slice.o, merge.i)
-        wiring.connect(m, parts.o, merge.labels)
+        wiring.connect(m, parts.o, label_slice.i)
+        wiring.connect(m, label_slice.o, merge.labels)
         wiring.connect(m, merge.o, keys.i)
         wiring.connect(m, keys.o, wiring.flipped(self.o))
-        # one summary per frame: all three parts, when all are there
+        # one summary per frame: all three parts, when all are there. The three are told it
+        # was taken one cycle later, from a register (their valids hold until then): the
+        # downstream ready no longer runs through the join into every stage's end-of-frame
+        # logic in one cycle (a slowest path of the chip, docs/chip.md 6). A summary a frame
+        # can spare the cycle.
         all3 = det.summary.valid & parts.summary.valid & keys.summary.valid
+        taken = Signal()
         ds = detect_summary_layout(dp)(det.summary.payload)
         ps = parts_summary_layout(parts.summary.payload)
         ks = keypoint_summary_layout(p)(keys.summary.payload)
         out = parts_top_summary_layout(dp, p)(self.summary.payload)
-        m.d.comb += [self.summary.valid.eq(all3),
-                     det.summary.ready.eq(self.summary.ready & all3),
-                     parts.summary.ready.eq(self.summary.ready & all3),
-                     keys.summary.ready.eq(self.summary.ready & all3)]
+        m.d.comb += [self.summary.valid.eq(all3 & ~taken),
+                     det.summary.ready.eq(taken),
+                     parts.summary.ready.eq(taken),
+                     keys.summary.ready.eq(taken)]
+        m.d.sync += taken.eq(self.summary.valid & self.summary.ready)
         m.d.comb += [out[name].eq(ds[name]) for name, _ in detect_summary_layout(dp)]
         m.d.comb += [out[name].eq(ps[name]) for name, _ in parts_summary_layout]
         m.d.comb += [out[name].eq(ks[name]) for name, _ in keypoint_summary_layout(p)]
