@@ -70,17 +70,16 @@ def save_clip(path, data: dict, meta: dict) -> Path:
     return path
 
 
-def clip_header(path) -> tuple[dict, set]:
-    """``(meta, field names)`` of a clip ``.npz`` without reading its frames."""
-    path = Path(path)
-    if not path.is_file():
-        raise ClipError(f"{path}: no such clip file")
+def _read_npz(path: Path, keys=None) -> tuple[set, dict, dict]:
+    """``(field names, arrays, meta)`` of a clip ``.npz``: the arrays named in ``keys`` (None:
+    all but the meta), every failure a :class:`ClipError`."""
     try:
         with np.load(path, allow_pickle=False) as z:
             names = set(z.files)
             missing = [k for k in REQUIRED if k not in names]
             if missing:
                 raise ClipError(f"{path}: not a clip file (missing {', '.join(missing)})")
+            arrays = {k: z[k] for k in (names - {"meta"} if keys is None else keys)}
             raw = z["meta"]
     except ClipError:
         raise
@@ -92,6 +91,15 @@ def clip_header(path) -> tuple[dict, set]:
         raise ClipError(f"{path}: meta is not JSON ({e})") from None
     if not isinstance(meta, dict):
         raise ClipError(f"{path}: meta is not a JSON object")
+    return names, arrays, meta
+
+
+def clip_header(path) -> tuple[dict, set]:
+    """``(meta, field names)`` of a clip ``.npz`` without reading its frames."""
+    path = Path(path)
+    if not path.is_file():
+        raise ClipError(f"{path}: no such clip file")
+    names, _, meta = _read_npz(path, keys=())
     return meta, names
 
 
@@ -102,21 +110,7 @@ def load_clip(path) -> Clip:
         return _load_png_folder(path)
     if not path.exists():
         raise ClipError(f"{path}: no such clip file or folder")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            names = set(z.files)
-            missing = [k for k in REQUIRED if k not in names]
-            if missing:
-                raise ClipError(f"{path}: not a clip file (missing {', '.join(missing)})")
-            arrays = {k: z[k] for k in names}
-    except ClipError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise ClipError(f"{path}: not a readable .npz clip ({e})") from None
-    try:
-        meta = json.loads(str(arrays.pop("meta")))
-    except json.JSONDecodeError as e:
-        raise ClipError(f"{path}: meta is not JSON ({e})") from None
+    _, arrays, meta = _read_npz(path)
     depth = arrays.pop("depth")
     if depth.ndim != 3 or depth.dtype != np.uint16:
         raise ClipError(f"{path}: depth must be (T,H,W) uint16, got {depth.shape} {depth.dtype}")

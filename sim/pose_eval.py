@@ -214,7 +214,6 @@ def surface_offsets(clips, params=DEFAULT):
     return tuple(int(round(float(np.median(d)))) if d else 0 for d in dz)
 
 
-
 def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progress=False,
                labels="tree"):
     """[(ClipTruth, ClipPose)] for ``clips`` [(path, Clip)] (each clip's frames are dropped once
