@@ -22,11 +22,12 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: frame into frames per second with it. Re-measure after changing a top (docs/chip.md 6 has the
 #: history). ``("top", 4)`` is the current chip's as routed by ``pcnnpose bitstream --board
 #: ulx3s-85f`` (a 25 MHz target, timing met, nextpnr's maximum for that routing): its place and
-#: route at a 100 or 85 MHz target did not converge here (docs/chip.md 6). The last four-lane
-#: chip that routed at a 100 MHz target (before the register slice, the four-port table, the
-#: output overlap and the label FIFO) ran at 71.21 MHz.
+#: route at a 100 or 85 MHz target did not converge here (docs/chip.md 6); at that target the
+#: figure moves with the placement by some 10 MHz. The last four-lane chip that routed at a
+#: 100 MHz target (before the register slice, the four-port table, the output overlap and the
+#: label FIFO) ran at 71.21 MHz.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 62.92}
+                     ("top", 2): 75.82, ("top", 4): 64.03}
 
 #: Port bits above which :func:`synthesize` wraps the top in :class:`SummaryShell` (the
 #: CABGA381 package has 365 user pins, some of them taken by configuration).
