@@ -98,17 +98,23 @@ def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):
     if cmd[0] != "verilator" and "/" not in cmd[0]:
         cmd = [tool_path(cmd[0]), *cmd[1:]]
     try:
-        proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+        if log is None:
+            proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
+            out = proc.stdout
+        else:
+            # Written while the tool runs, so a build stopped by hand or by a timeout still
+            # shows how far it got (a place and route can take most of an hour).
+            with open(log, "w") as f:
+                proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT)
+            out = Path(log).read_text(errors="replace")
     except FileNotFoundError as e:
         raise ToolError(f"{what}: {cmd[0]} not found") from e
-    if log is not None:
-        Path(log).write_text(proc.stdout)
     if proc.returncode != 0:
-        tail = "\n".join(proc.stdout.strip().splitlines()[-15:])
+        tail = "\n".join(out.strip().splitlines()[-15:])
         where = f" (full log: {log})" if log is not None else ""
         raise ToolError(f"{what} failed with exit {proc.returncode}{where}:\n{tail}")
-    return proc.stdout
+    return out
 
 
 class using_env:

@@ -1,0 +1,32 @@
+"""``hw.toolchain.run_tool``: the build tools' logs and errors."""
+
+import sys
+
+import pytest
+
+from hw.toolchain import ToolError, run_tool
+
+# The child checks its own log: the line it printed must already be in the file while it runs.
+_SELF_CHECK = ("import pathlib, sys; print('placing', flush=True); "
+               "sys.exit(0 if 'placing' in pathlib.Path(sys.argv[1]).read_text() else 3)")
+
+
+def test_the_log_is_written_while_the_tool_runs(tmp_path):
+    """A place and route stopped by hand or by a timeout must leave its log so far."""
+    log = tmp_path / "nextpnr.log"
+    out = run_tool([sys.executable, "-c", _SELF_CHECK, str(log)], log=log, what="child")
+    assert out == log.read_text() == "placing\n"
+
+
+def test_a_failing_tool_reports_the_tail_of_its_output(tmp_path):
+    log = tmp_path / "t.log"
+    cmd = [sys.executable, "-c", "import sys; print('\\n'.join(map(str, range(40)))); "
+           "sys.exit(5)"]
+    with pytest.raises(ToolError) as e:
+        run_tool(cmd, log=log, what="child")
+    msg = str(e.value)
+    assert "child failed with exit 5" in msg and str(log) in msg
+    assert msg.splitlines()[-1] == "39" and "\n24\n" not in msg     # the last 15 lines only
+    assert log.read_text().splitlines() == [str(i) for i in range(40)]
+    with pytest.raises(ToolError, match="exit 5"):
+        run_tool(cmd, what="child")                                  # no log: still the tail
