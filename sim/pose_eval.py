@@ -129,7 +129,7 @@ class ClipTruth:
     """What the joint and posture evaluations need of a clip's ground truth, without its
     frames (:func:`clip_poses` keeps these, so thousands of clips fit in memory): the joints
     (T, 15, 3), per frame which joints are visible and whether the person is seen, the
-    posture labels and the intrinsics. ``parts`` is True when the clip had a part map."""
+    posture labels and the intrinsics."""
 
     joints: np.ndarray | None
     visible: np.ndarray | None
@@ -137,7 +137,12 @@ class ClipTruth:
     posture: np.ndarray | None
     intrinsics: object
     frames: int
-    parts: bool = True
+
+    @property
+    def parts(self):
+        """True when the clip had a part map, else None (what a :class:`Clip`'s ``parts`` tells
+        the joint evaluation)."""
+        return None if self.visible is None else True
 
     @classmethod
     def of(cls, clip):
@@ -149,7 +154,7 @@ class ClipTruth:
             seen = np.array([person_seen(clip, k) for k in range(T)], dtype=bool)
         return cls(clip.joints, vis, seen,
                    None if clip.posture is None else np.asarray(clip.posture),
-                   clip.intrinsics, T, parts=True if clip.parts is not None else None)
+                   clip.intrinsics, T)
 
 
 def _ap(conf, hit, n_visible):
