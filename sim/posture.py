@@ -8,8 +8,9 @@ docs/keypoints.md 3-4).
   above the shoulders; trunk tilt; vertical and horizontal extent; horizontal and vertical
   speed) -> a shallow decision tree learned on the training split's frames
   (:func:`train_posture`), shipped as ``golden/models/posture.json`` (:class:`PostureModel`).
-* Fall alarm (:class:`FallAlarm`): a fast drop of the upper body of a well-seen person, then
-  a second in which the person is only seen lying low, or not seen.
+* Fall alarm (:class:`FallAlarm`): a fast drop of the upper body of a well-seen person, then,
+  0.8 s after the drop began, half a second in which the person is only seen lying low, or
+  not seen.
 """
 
 from __future__ import annotations
@@ -221,17 +222,22 @@ class FallAlarm:
 
     A *drop* at a frame ``k`` that sees the person well (at least ``SEEN_PARTS`` parts): some
     well-seen frame at most ``window_s`` earlier had the upper body (:func:`upper_height`)
-    ``drop_m`` or more higher. The drop becomes an alarm ``hold_s`` later unless a well-seen
-    frame in between has the upper body above ``lying_m``: the person must end up lying low,
-    or out of sight (a person lying on the floor near an SR4000 mounted at 1.2 m is below its
-    field of view). After an alarm it re-arms when the person is seen above ``lying_m``.
-    The figures were set from the training split (docs/keypoints.md 4).
+    ``drop_m`` or more higher. A drop that is still under way at a well-seen frame with the
+    upper body above ``lying_m`` keeps its first frame; a well-seen frame above ``lying_m``
+    that is no longer dropping cancels it (the person stopped, e.g. at the bottom of a bend).
+    The alarm fires once ``hold_s`` have passed since the drop's first frame and the person
+    has been seen only lying low (upper body at most ``lying_m``), or not seen well, for the
+    last ``low_s``: the person must end up lying low, or out of sight (a person lying on the
+    floor near an SR4000 mounted at 1.2 m is below its field of view). After an alarm it
+    re-arms when the person is seen above ``lying_m``. The figures were set on the training
+    split and a development render (docs/keypoints.md 4).
     """
 
     drop_m: float = 0.4
     window_s: float = 0.4
     lying_m: float = 0.5
-    hold_s: float = 1.0
+    hold_s: float = 0.8
+    low_s: float = 0.5
 
     def run(self, world, conf, fps, cut=None):
         """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
@@ -243,18 +249,23 @@ class FallAlarm:
             seen &= ~np.asarray(cut, dtype=bool)
         win = max(1, int(round(self.window_s * fps)))
         hold = max(1, int(round(self.hold_s * fps)))
-        fired, pending, armed = [], None, True
+        low = max(1, int(round(self.low_s * fps)))
+        fired, start, armed, last_high = [], None, True, None
         for k in range(len(h)):
+            past = [a for a in range(max(0, k - win), k) if seen[a]]
+            dropping = bool(seen[k] and past and max(h[a] for a in past) - h[k] >= self.drop_m)
             if seen[k] and h[k] > self.lying_m:
-                pending = None
-                armed = True
-            if armed and pending is None and seen[k]:
-                past = [a for a in range(max(0, k - win), k) if seen[a]]
-                if past and max(h[a] for a in past) - h[k] >= self.drop_m:
-                    pending = k
-            if pending is not None and k - pending >= hold:
+                last_high = k
+                if not dropping:
+                    start = None
+                if start is None:
+                    armed = True
+            if armed and start is None and dropping:
+                start = k
+            if (start is not None and k - start >= hold
+                    and (last_high is None or k - last_high >= low)):
                 fired.append(k)
-                pending, armed = None, False
+                start, armed = None, False
         return fired
 
 

@@ -134,6 +134,29 @@ def test_fall_alarm_fires_when_the_person_drops_out_of_sight():
     assert len(FallAlarm().run(w, c, 30.0)) == 1
 
 
+def test_fall_alarm_counts_its_hold_from_the_start_of_the_drop():
+    # the upper body reaches 0.5 m 0.8 s before the clip ends: the alarm must fire in time
+    # (a hold counted from the frame the person gets low runs past the clip's end)
+    upper = _ramp(1.3, 0.2, 0.5, after=18)
+    w, c = _track(upper)
+    low = int(np.argmax(upper <= 0.5))
+    assert len(upper) - low < 30                     # less than 1 s of lying in the clip
+    fired = FallAlarm().run(w, c, 30.0)
+    assert len(fired) == 1 and fired[0] < len(upper)
+
+
+def test_fall_alarm_cancels_a_drop_that_stops_above_the_floor():
+    # a fast bend to 0.8 m, held, then the person leaves the view (not seen well): the drop
+    # ended at the bend, so the frames out of view are no fall
+    w, c = _track(_ramp(1.3, 0.8, 0.3, after=60))
+    c[30 + 9 + 15:] = 0
+    assert FallAlarm().run(w, c, 30.0) == []
+    # and the same bend still falling when the person is lost is an alarm
+    c2 = np.full_like(c, 2000.0)
+    c2[30 + 9:] = 0
+    assert len(FallAlarm().run(w, c2, 30.0)) == 1
+
+
 @pytest.mark.parametrize("what, upper", [
     ("lying down slowly", _ramp(1.3, 0.2, 4.0)),
     ("sitting down fast", _ramp(1.3, 0.85, 0.3)),
