@@ -350,16 +350,24 @@ def _detect_overrides(pairs):
     return out
 
 
+def _training_clips(data):
+    """The training split of every folder in ``data`` (``--data DIR [DIR ...]``), one
+    :class:`sim.evaluate.ClipSet`."""
+    from .evaluate import ClipSet, clip_paths
+    return ClipSet([p for d in data for p in clip_paths(d, "train").paths])
+
+
 def _train_posture(args):
-    from .evaluate import clip_paths
     from .pose_eval import clip_poses, posture_data
     from .posture import train_posture
+    if args.max_depth < 1 or args.min_leaf < 1:
+        raise UsageError("--max-depth and --min-leaf must be >= 1")
     model = _parts_model(args.model)
-    clips = clip_paths(args.data, "train")
+    clips = _training_clips(args.data)
     X, y = posture_data(clip_poses(clips, model, progress=True))
-    pm = train_posture(X, y, seed=args.seed)
-    pm.training.update({"data": str(args.data), "parts_model": str(args.model or "shipped"),
-                        "clips": len(clips)})
+    pm = train_posture(X, y, max_depth=args.max_depth, min_leaf=args.min_leaf, seed=args.seed)
+    pm.training.update({"data": [str(d) for d in args.data],
+                        "parts_model": str(args.model or "shipped"), "clips": len(clips)})
     path = pm.save(args.out)
     leaves = sum(f < 0 for f in pm.feature)
     print(f"wrote {path}: posture tree of {len(pm.feature)} nodes ({leaves} leaves) from "
@@ -381,7 +389,6 @@ def cmd_train(args):
 
     from golden.tree import MAX_LAYERS
 
-    from .evaluate import clip_paths
     from .parts_eval import part_frames, train_model
     if args.task == "posture":
         return _train_posture(args)
@@ -389,14 +396,16 @@ def cmd_train(args):
         raise UsageError(f"--layers must be 1..{MAX_LAYERS}, not {args.layers}")
     if args.per_frame < 1:
         raise UsageError("--per-frame must be >= 1")
-    clips = clip_paths(args.data, "train")
+    clips = _training_clips(args.data)
     frames = part_frames(clips, progress=True)
-    print(f"train: {len(frames)} frames of {len(clips)} training clip(s) from {args.data}")
+    print(f"train: {len(frames)} frames of {len(clips)} training clip(s) from "
+          f"{', '.join(map(str, args.data))}")
     bar = tqdm(total=args.layers, desc="layers", unit="layer")
     model = train_model(frames, layers=args.layers, seed=args.seed, per_frame=args.per_frame,
                         log=tqdm.write, progress=lambda k, n: bar.update(1))
     bar.close()
-    model.training["data"] = str(args.data)
+    model.training["data"] = str(args.data[0]) if len(args.data) == 1 else [
+        str(d) for d in args.data]
     path = model.save(args.out)
     tr = model.training
     print(f"wrote {path}: {model.n_layers} layers, {4 ** model.n_layers} leaves "
@@ -547,6 +556,7 @@ def _geometry(p):
 
 
 def build_parser():
+    from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF
     ap = argparse.ArgumentParser(
         prog="pcnnpose",
         description="PCNN depth-camera posture accelerator: simulate, build, render, bench.")
@@ -659,8 +669,8 @@ def build_parser():
 
     p = sub.add_parser("train", help="train the body-part tree on a rendered dataset's "
                        "training split")
-    p.add_argument("--data", required=True, help="folder of clips (pcnnpose render --preset "
-                   "paper)")
+    p.add_argument("--data", required=True, nargs="+", metavar="DIR", help="folder(s) of "
+                   "clips (pcnnpose render --preset paper); their training splits are used")
     p.add_argument("--out", required=True, help="model file to write (JSON)")
     p.add_argument("--task", choices=["parts", "posture"], default="parts", help="parts: the "
                    "body-part tree (default); posture: the posture tree on the key points of "
@@ -671,6 +681,10 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0, help="pixel sampling seed (default 0)")
     p.add_argument("--per-frame", type=int, default=300, help="training pixels drawn per "
                    "frame (default 300)")
+    p.add_argument("--max-depth", type=int, default=POSTURE_DEPTH, help="posture: tree depth "
+                   f"(default {POSTURE_DEPTH})")
+    p.add_argument("--min-leaf", type=int, default=POSTURE_MIN_LEAF, help="posture: frames "
+                   f"per leaf at least (default {POSTURE_MIN_LEAF})")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_train)
 

@@ -24,8 +24,9 @@ import numpy as np
 from .body import J
 
 __all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelError",
-           "train_posture", "default_posture_path", "FallAlarm", "fall_events", "SEEN_PARTS",
-           "cut_by_edge", "EDGE_PX", "upper_height", "postures", "NO_PERSON"]
+           "train_posture", "default_posture_path", "POSTURE_DEPTH", "POSTURE_MIN_LEAF",
+           "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge", "EDGE_PX", "upper_height",
+           "postures", "NO_PERSON"]
 
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
@@ -197,7 +198,12 @@ def postures(pmodel, world, conf, fps):
     return out
 
 
-def train_posture(X, y, max_depth=6, min_leaf=50, seed=0):
+#: The shipped posture tree's size (chosen on a validation render, docs/keypoints.md 4).
+POSTURE_DEPTH = 12
+POSTURE_MIN_LEAF = 100
+
+
+def train_posture(X, y, max_depth=POSTURE_DEPTH, min_leaf=POSTURE_MIN_LEAF, seed=0):
     """Learn the tree on training frames ``X`` (features) with labels ``y`` (names)."""
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)

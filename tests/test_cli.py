@@ -114,6 +114,30 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     assert "per_part" in j["parts"] and "pixel" in j["detection"]
 
 
+def test_train_takes_the_training_clips_of_several_folders(tmp_path, capsys):
+    """``train --data A B``: the training splits of both folders, each clip once."""
+    import shutil
+    data = _tiny_paper(tmp_path)
+    clips = sorted(data.glob("*.npz"))
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    for k, c in enumerate(clips):
+        shutil.copy(c, (a if k % 2 else b) / c.name)
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    assert main(["train", "--task", "posture", "--data", str(data), "--out", str(one),
+                 "--min-leaf", "5", "--json", str(tmp_path / "o.json")]) == 0
+    assert main(["train", "--task", "posture", "--data", str(a), str(b), "--out", str(two),
+                 "--min-leaf", "5", "--json", str(tmp_path / "t.json")]) == 0
+    t1 = json.loads((tmp_path / "o.json").read_text())["training"]
+    t2 = json.loads((tmp_path / "t.json").read_text())["training"]
+    assert t2["data"] == [str(a), str(b)] and t1["clips"] == t2["clips"] == 3
+    assert t1["frames"] == t2["frames"] and t2["min_leaf"] == 5
+    assert main(["train", "--data", str(a), str(b), "--out", str(tmp_path / "m.json"),
+                 "--layers", "1", "--per-frame", "50"]) == 0
+    assert json.loads((tmp_path / "m.json").read_text())["training"]["data"] == [str(a), str(b)]
+
+
 def test_sim_pcnn_stage_alone(tmp_path):
     out = tmp_path / "s.json"
     assert main(["sim", "--frames", "1", *SMALL, "--stages", "pcnn", "--json", str(out)]) == 0
@@ -152,6 +176,8 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "no such model"),
     (["train", "--data", "/nonexistent", "--out", "/tmp/m.json"], "neither a clip file"),
     (["train", "--data", ".", "--out", "/tmp/m.json", "--layers", "7"], "--layers"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.json", "--max-depth", "0"],
+     "--max-depth"),
     (["sim", "--model", "/nonexistent.json"], "no such model"),
     (["eval", "--task", "posture", "--data", ".", "--posture-model", "/nonexistent.json"],
      "cannot read"),
