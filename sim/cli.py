@@ -415,6 +415,25 @@ def cmd_train(args):
     return 0
 
 
+def _tree_training(model, args):
+    """``(folders, per_frame, seed)`` of the pixels the tree was trained on, for the forest
+    baseline and Fig. 7: ``--train-data`` if given, else the folders the model file records
+    when they are all here, else ``--data``'s training split (with a note)."""
+    from .parts_eval import TRAIN_PER_FRAME
+    tr = model.training or {}
+    per_frame, seed = int(tr.get("per_frame", TRAIN_PER_FRAME)), int(tr.get("seed", 0))
+    if args.train_data:
+        return [Path(d) for d in args.train_data], per_frame, seed
+    rec = tr.get("data")
+    rec = [rec] if isinstance(rec, str) else list(rec or [])
+    if rec and all(Path(d).is_dir() for d in rec):
+        return [Path(d) for d in rec], per_frame, seed
+    print(f"note: the model's training data ({', '.join(rec) or 'not recorded'}) is not here; "
+          f"the baseline and Fig. 7 use the training split of {args.data} (--train-data DIR "
+          "to choose)")
+    return [Path(args.data)], per_frame, seed
+
+
 def _eval_parts(args):
     from .evaluate import clip_paths
     from .parts_eval import layer_sweep, part_frames, parts_eval, plots
@@ -422,12 +441,21 @@ def _eval_parts(args):
     split = None if args.split == "all" else args.split
     test = part_frames(clip_paths(args.data, split), roi=args.roi, progress=True)
     need_train = args.baseline or args.plots
-    train = part_frames(clip_paths(args.data, "train"), progress=True) if need_train else None
+    train = None
+    if need_train:
+        folders, per_frame, seed = _tree_training(model, args)
+        train = part_frames(_training_clips(folders), progress=True)
+        print(f"baseline / Fig. 7 training pixels: the training split of "
+              f"{', '.join(map(str, folders))}, {per_frame} a frame, seed {seed}")
     print(f"eval parts: {len(test)} frames of split {args.split} from {args.data}, model "
           f"{args.model or 'shipped'} ({model.n_layers} layers), ROI {args.roi}")
-    res = parts_eval(train, test, model, baseline=args.baseline)
+    res = parts_eval(train, test, model, baseline=args.baseline,
+                     **({"per_frame": per_frame, "seed": seed} if need_train else {}))
     res.update({"task": "parts", "split": args.split, "data": str(args.data), "roi": args.roi,
                 "model": str(args.model or "shipped")})
+    if need_train:
+        res["training_pixels"] = {"data": [str(d) for d in folders], "per_frame": per_frame,
+                                  "seed": seed}
     print(f"mean per-part accuracy {res['mean']} (pixel accuracy {res['pixel_accuracy']}, "
           f"{res['pixels']} pixels)" + (f"; forest baseline {res['baseline']['mean']}"
                                         if "baseline" in res else ""))
@@ -435,7 +463,7 @@ def _eval_parts(args):
         b = f"  forest {res['baseline']['per_part'][name]}" if "baseline" in res else ""
         print(f"  {name:>10}: {acc}{b}")
     if args.plots:
-        res["layer_sweep"] = layer_sweep(train, test, model)
+        res["layer_sweep"] = layer_sweep(train, test, model, seed=seed, per_frame=per_frame)
         for p in plots(args.plots, res["layer_sweep"], res):
             print(f"wrote {p}")
     return res
@@ -664,6 +692,9 @@ def build_parser():
                    "Shotton-style forest (golden/forest.py) on the same pixels")
     p.add_argument("--plots", default=None, help="parts: write Fig. 7 and Fig. 8 (PNG) here "
                    "(Fig. 8 compares with the baseline when --baseline is given)")
+    p.add_argument("--train-data", nargs="+", default=None, metavar="DIR", help="parts: the "
+                   "folders whose training split the baseline and Fig. 7 train on (default: "
+                   "the ones the model file records, else --data)")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_eval)
 

@@ -109,8 +109,10 @@ def model_memory(model: Model):
 
 
 def parts_eval(train_frames, test_frames, model: Model, baseline=False, seed=0, log=print,
-               test_ps=None):
-    """Figures of ``model`` on ``test_frames`` (and of the forest baseline)."""
+               test_ps=None, per_frame=TRAIN_PER_FRAME):
+    """Figures of ``model`` on ``test_frames`` (and of the forest baseline, trained on at most
+    ``per_frame`` pixels of each of ``train_frames``, drawn with ``seed``: the tree's
+    training pixels when these are the tree's training frames and settings)."""
     t0 = time.perf_counter()
     conf = np.zeros((N_PARTS + 1, N_PARTS + 1), dtype=np.int64)
     for fr in test_frames:
@@ -127,7 +129,7 @@ def parts_eval(train_frames, test_frames, model: Model, baseline=False, seed=0, 
         from golden.forest import train_forest
         if log:
             log("baseline: training the Shotton-style forest on the same training pixels")
-        ps = pixel_set(train_frames, per_frame=TRAIN_PER_FRAME, seed=seed)
+        ps = pixel_set(train_frames, per_frame=per_frame, seed=seed)
         forest = train_forest(ps, seed=seed)
         tp = test_ps if test_ps is not None else pixel_set(test_frames, per_frame=None)
         pred = forest.predict(tp)

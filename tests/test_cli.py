@@ -83,6 +83,16 @@ def test_train_and_eval_parts(tmp_path, capsys):
     assert [r["layers"] for r in j["layer_sweep"]] == [1, 2]
     assert (plots / "fig7_layers.png").stat().st_size > 1000
     assert (plots / "fig8_parts.png").stat().st_size > 1000
+    # the forest trains on the tree's own training pixels: its folders, 200 a frame
+    assert j["training_pixels"] == {"data": [str(data)], "per_frame": 200, "seed": 0}
+    # a model whose training folders are not here: --data's training split, said so
+    m["training"]["data"] = str(tmp_path / "gone")
+    model.write_text(json.dumps(m))
+    capsys.readouterr()
+    assert main(["eval", "--task", "parts", "--data", str(data), "--model", str(model),
+                 "--baseline", "--json", str(out)]) == 0
+    assert "not here" in capsys.readouterr().out
+    assert json.loads(out.read_text())["training_pixels"]["data"] == [str(data)]
 
 
 def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
