@@ -15,7 +15,7 @@ from golden.params import DEFAULT, PcnnParams
 from .toolchain import BUILD, config_hash, run_tool
 
 __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ",
-           "report_figures"]
+           "report_figures", "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS"]
 
 #: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
 #: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
@@ -28,6 +28,46 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: label FIFO) ran at 71.21 MHz.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 64.03}
+
+#: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
+DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
+#: Memories of at most this many bits are counted as distributed (LUT) RAM, not block RAM.
+LUTRAM_BITS = 2048
+
+
+def _dp16kd(width, depth, read_ports):
+    """Block RAMs one memory takes: the cheapest aspect ratio, times the copies its read ports
+    need (a DP16KD has two ports: the write port reads too)."""
+    if width * depth <= LUTRAM_BITS:
+        return 0
+    one = min(-(-width // w) * -(-depth // d) for d, w in DP16KD_MODES)
+    return one * max(1, (read_ports + 1) // 2)
+
+
+def memory_inventory(top):
+    """Every ``lib.memory.Memory`` of an (unelaborated) Amaranth ``top``, largest first:
+    ``[{"path", "width", "depth", "read_ports", "write_ports", "dp16kd"}]``, ``dp16kd`` an
+    estimate of the block RAMs Yosys maps it to (:func:`_dp16kd`; within 2 % of Yosys on the
+    whole chip: docs/chip.md 6). Without running Yosys: where the block RAMs go."""
+    from amaranth.hdl import Fragment, Shape
+    from amaranth.hdl._mem import MemoryInstance
+    rows = []
+
+    def walk(frag, path):
+        for sub, name, *_ in frag.subfragments:
+            here = f"{path}.{name}"
+            if isinstance(sub, MemoryInstance):
+                data = sub._data
+                width = Shape.cast(data.shape).width
+                nr = len(sub._read_ports)
+                rows.append({"path": here, "width": width, "depth": data.depth,
+                             "read_ports": nr, "write_ports": len(sub._write_ports),
+                             "dp16kd": _dp16kd(width, data.depth, nr)})
+            walk(sub, here)
+
+    walk(Fragment.get(top, None), "top")
+    return sorted(rows, key=lambda r: (-r["dp16kd"], r["path"]))
+
 
 #: Port bits above which :func:`synthesize` wraps the top in :class:`SummaryShell` (the
 #: CABGA381 package has 365 user pins, some of them taken by configuration).

@@ -237,6 +237,30 @@ def cmd_verilog(args):
     return 0
 
 
+def _inventory(args, params):
+    from hw.synth import DEVICES, memory_inventory
+    from hw.tops import make_top
+    rows = memory_inventory(make_top(args.top, params, nominal_detect_params(params)))
+    total = sum(r["dp16kd"] for r in rows)
+    have = DEVICES[args.device][4]
+    print(f"memories of '{args.top}' at {params.width}x{params.height}, {params.lanes} lane(s) "
+          f"(block RAMs estimated, Yosys not run):")
+    print(f"{'DP16KD':>6}  {'width':>5} x {'depth':>6}  {'reads':>5}  memory")
+    for r in rows:
+        print(f"{r['dp16kd']:>6}  {r['width']:>5} x {r['depth']:>6}  {r['read_ports']:>5}  "
+              f"{r['path']}")
+    groups = {}
+    for r in rows:
+        key = ".".join(r["path"].split(".")[1:4])
+        groups[key] = groups.get(key, 0) + r["dp16kd"]
+    print("by stage: " + ", ".join(f"{k} {v}" for k, v in
+                                   sorted(groups.items(), key=lambda kv: -kv[1]) if v))
+    print(f"total: {total} DP16KD of the {args.device}'s {have}")
+    _write_json(args.json, {"top": args.top, "width": params.width, "height": params.height,
+                            "lanes": params.lanes, "dp16kd": total, "memories": rows})
+    return 0
+
+
 def cmd_synth(args):
     from hw.synth import DEVICES, synthesize
     from hw.tops import TOPS
@@ -245,6 +269,8 @@ def cmd_synth(args):
     if args.device not in DEVICES:
         raise UsageError(f"unknown device {args.device!r}; choose from {', '.join(DEVICES)}")
     params = _params(args)
+    if args.inventory:
+        return _inventory(args, params)
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq,
                    dp=nominal_detect_params(params))
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
@@ -628,6 +654,8 @@ def build_parser():
     p.add_argument("--top", default="pcnn")
     p.add_argument("--device", default="LFE5U-85F")
     p.add_argument("--freq", type=float, default=100, help="target clock, MHz (default 100)")
+    p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
+                   "block RAMs each takes (an estimate; no Yosys run)")
     _geometry(p)
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_synth)
