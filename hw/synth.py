@@ -15,7 +15,7 @@ from golden.params import DEFAULT, PcnnParams
 from .toolchain import BUILD, config_hash, run_tool
 
 __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ",
-           "report_figures", "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS"]
+           "report_figures", "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS", "LUTRAM_DEPTH"]
 
 #: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
 #: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
@@ -31,14 +31,17 @@ MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
-#: Memories of at most this many bits are counted as distributed (LUT) RAM, not block RAM.
+#: Memories of at most this many bits, or at most ``LUTRAM_DEPTH`` words deep, are counted as
+#: distributed (LUT) RAM, not block RAM (Yosys maps the PCNN engine's 120-bit, 32- and 40-deep
+#: line buffers to TRELLIS_DPR16X4s: checked with synth_ecp5 on the ``pcnn`` top).
 LUTRAM_BITS = 2048
+LUTRAM_DEPTH = 64
 
 
 def _dp16kd(width, depth, read_ports):
     """Block RAMs one memory takes: the cheapest aspect ratio, times the copies its read ports
     need (a DP16KD has two ports: the write port reads too)."""
-    if width * depth <= LUTRAM_BITS:
+    if width * depth <= LUTRAM_BITS or depth <= LUTRAM_DEPTH:
         return 0
     one = min(-(-width // w) * -(-depth // d) for d, w in DP16KD_MODES)
     return one * max(1, (read_ports + 1) // 2)
@@ -47,8 +50,8 @@ def _dp16kd(width, depth, read_ports):
 def memory_inventory(top):
     """Every ``lib.memory.Memory`` of an (unelaborated) Amaranth ``top``, largest first:
     ``[{"path", "width", "depth", "read_ports", "write_ports", "dp16kd"}]``, ``dp16kd`` an
-    estimate of the block RAMs Yosys maps it to (:func:`_dp16kd`; within 2 % of Yosys on the
-    whole chip: docs/chip.md 6). Without running Yosys: where the block RAMs go."""
+    estimate of the block RAMs Yosys maps it to (:func:`_dp16kd`; 2 % below Yosys on the whole
+    chip: docs/chip.md 6). Without running Yosys: where the block RAMs go."""
     from amaranth.hdl import Fragment, Shape
     from amaranth.hdl._mem import MemoryInstance
     rows = []

@@ -27,6 +27,7 @@ def test_dp16kd_estimate_per_memory():
     assert _dp16kd(1, 25344, 1) == 2             # 16384 x 1, twice
     assert _dp16kd(120, 2048, 1) == 14           # 2048 x 9: 14 side by side
     assert _dp16kd(12, 256, 1) == 1 and _dp16kd(6, 256, 1) == 0   # 3072 vs 1536 bits
+    assert _dp16kd(120, 40, 1) == 0              # a line buffer: LUT RAM, as Yosys maps it
 
 
 def test_inventory_lists_the_frame_store_and_sums_in_the_cli(tmp_path, capsys):
