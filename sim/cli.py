@@ -467,21 +467,21 @@ def _eval_parts(args):
     split = None if args.split == "all" else args.split
     test = part_frames(clip_paths(args.data, split), roi=args.roi, progress=True)
     need_train = args.baseline or args.plots
-    train = None
+    train = pixels = None
     if need_train:
         folders, per_frame, seed = _tree_training(model, args)
         train = part_frames(_training_clips(folders), progress=True)
+        pixels = {"data": [str(d) for d in folders], "per_frame": per_frame, "seed": seed}
         print(f"baseline / Fig. 7 training pixels: the training split of "
-              f"{', '.join(map(str, folders))}, {per_frame} a frame, seed {seed}")
+              f"{', '.join(pixels['data'])}, {per_frame} a frame, seed {seed}")
     print(f"eval parts: {len(test)} frames of split {args.split} from {args.data}, model "
           f"{args.model or 'shipped'} ({model.n_layers} layers), ROI {args.roi}")
     res = parts_eval(train, test, model, baseline=args.baseline,
-                     **({"per_frame": per_frame, "seed": seed} if need_train else {}))
+                     **({k: pixels[k] for k in ("per_frame", "seed")} if pixels else {}))
     res.update({"task": "parts", "split": args.split, "data": str(args.data), "roi": args.roi,
                 "model": str(args.model or "shipped")})
-    if need_train:
-        res["training_pixels"] = {"data": [str(d) for d in folders], "per_frame": per_frame,
-                                  "seed": seed}
+    if pixels:
+        res["training_pixels"] = pixels
     print(f"mean per-part accuracy {res['mean']} (pixel accuracy {res['pixel_accuracy']}, "
           f"{res['pixels']} pixels)" + (f"; forest baseline {res['baseline']['mean']}"
                                         if "baseline" in res else ""))
@@ -489,7 +489,8 @@ def _eval_parts(args):
         b = f"  forest {res['baseline']['per_part'][name]}" if "baseline" in res else ""
         print(f"  {name:>10}: {acc}{b}")
     if args.plots:
-        res["layer_sweep"] = layer_sweep(train, test, model, seed=seed, per_frame=per_frame)
+        res["layer_sweep"] = layer_sweep(train, test, model, seed=pixels["seed"],
+                                         per_frame=pixels["per_frame"])
         for p in plots(args.plots, res["layer_sweep"], res):
             print(f"wrote {p}")
     return res
