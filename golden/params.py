@@ -162,6 +162,13 @@ class DetectParams:
         raw &= Q(D(t)) != qmax & Q(D(t-1)) != qmax  (only without invalid_far)
         E = raw;  near = E & Q(D(t)) < Q(D(t-1));  gone = E & ~near
 
+    ``D(t-1)`` is the *reference frame*: with ``ref_every = N`` the frame store is rewritten
+    only by the frames whose index since reset is a multiple of N, so frame t is compared with
+    frame ``N * ((t - 1) // N)`` (N = 1: the previous frame, the paper). A person who moves a
+    fraction of a pixel a frame (standing still, far away) has moved a few pixels after N
+    frames; the hardware keeps the same single frame store. ``rule = "paper"`` always compares
+    consecutive frames.
+
     ``flat``: mixed ("flying") pixels flicker at every depth edge from frame to frame, so a change
     counts only where frame t has a smooth surface. ``flat_prev``: dark or distant surfaces drop
     in and out of validity; an invalid pixel counts as "nothing there before" only inside a
@@ -192,7 +199,7 @@ class DetectParams:
     flat: int = 24
     flat_prev: bool = True
     invalid_far: bool = True
-    min_overlap: int = 1
+    min_overlap: int = 2
     seed_net: bool = True
     carry: bool = True
     carry_shift: int = 1
@@ -205,6 +212,7 @@ class DetectParams:
     max_segments: int = 1024
     floor: tuple = ()
     rule: str = "pixel"
+    ref_every: int = 6
 
     _BOOLS = ("flat_prev", "invalid_far", "seed_net", "carry")
 
@@ -246,6 +254,8 @@ class DetectParams:
         for name in ("min_area_cm2", "max_area_cm2"):
             if not 0 <= getattr(self, name) < 1 << 20:
                 raise ValueError(f"{name} must be in 0..{(1 << 20) - 1}")
+        if not 1 <= self.ref_every <= 255:
+            raise ValueError(f"ref_every must be in 1..255, not {self.ref_every}")
         if self.fxfy < 1:
             raise ValueError(f"fxfy must be >= 1, not {self.fxfy}")
         if self.max_segments not in (256, 512, 1024, 2048, 4096):

@@ -15,7 +15,8 @@ from .params import DEFAULT, DETECT_DEFAULT
 from .tempdiff import TempDiff, tempdiff
 
 __all__ = ["Selection", "segment_counts", "band_depth_mm", "area_bounds", "compact_ids",
-           "select", "select_paper", "detect_clip", "detect_stream", "gate", "select_cycles"]
+           "select", "select_paper", "detect_clip", "detect_stream", "gate", "select_cycles",
+           "reference_frame"]
 
 
 @dataclass
@@ -142,7 +143,8 @@ def gate(depth, dp=DETECT_DEFAULT):
 
 def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
     """The detection stage over a clip ``depth (T, H, W)`` (raw camera frames): the list of
-    :class:`Selection`. The first frame has no previous frame, so its E is empty.
+    :class:`Selection`. The first frame has no previous frame, so its E is empty; frame k is
+    compared with the reference frame :func:`reference_frame` ``(k, dp)``.
 
     ``pcnn`` may pass precomputed ``(times, segs)`` of the gated frames
     (``golden.pcnn.literal`` + ``segments``) to save time when sweeping selection parameters.
@@ -159,7 +161,8 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
             s = stimulus(gated[k], params)
             t = literal(s, params)
             seg = segments(t, s, params)
-        td = tempdiff(gated[k], gated[k - 1] if k else None, dp)
+        ref = reference_frame(k, dp)
+        td = tempdiff(gated[k], None if ref is None else gated[ref], dp)
         if dp.rule == "paper":
             sel = select_paper(seg, prev_seg, td, params, dp)
         else:
@@ -167,6 +170,16 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
         out.append(sel)
         prev_mask, prev_seg = sel.mask, seg
     return out
+
+
+def reference_frame(k, dp=DETECT_DEFAULT):
+    """The frame (index since reset) that frame ``k``'s temporal difference compares with: the
+    last frame before it whose index is a multiple of ``dp.ref_every``, or None for frame 0
+    (the paper's rule: always the previous frame)."""
+    if k < 1:
+        return None
+    n = 1 if dp.rule == "paper" else dp.ref_every
+    return n * ((k - 1) // n)
 
 
 def select_cycles(params=DEFAULT, passes=1):

@@ -83,7 +83,8 @@ class TempDiff(wiring.Component):
     ``flush_cycles`` advances to finish the map (and one cycle more: the window pipeline runs a
     cycle behind the advance, whose enable is registered), then publishes the frame's
     ``counts[parity]`` and flips ``parity``. The first frame after reset has no previous
-    frame: its E is empty.
+    frame: its E is empty. The store is rewritten only by the frames whose index since reset
+    is a multiple of ``dp.ref_every``: it holds the reference frame.
     At most two published frames wait for the selection (one per parity): a third frame does
     not start until ``release`` says the oldest was used (a short frame is padded here without
     the engine, so without this it could overwrite a parity the selection still reads).
@@ -138,6 +139,9 @@ class TempDiff(wiring.Component):
         pend_last = Signal()
         parity = Signal()
         have_prev = Signal()
+        # frames since reset modulo dp.ref_every: only frame 0 of each period rewrites the
+        # store, which so holds the reference frame (golden.select.reference_frame)
+        ref_phase = Signal(range(max(2, dp.ref_every)))
         n_near = Signal(16)
         n_far = Signal(16)
 
@@ -212,6 +216,7 @@ class TempDiff(wiring.Component):
                 m.d.sync += [
                     parity.eq(~parity), have_prev.eq(1), n_near.eq(0), n_far.eq(0),
                     state.eq(Mux(pend, PEND, WAIT)),
+                    ref_phase.eq(Mux(ref_phase == dp.ref_every - 1, 0, ref_phase + 1)),
                 ]
                 with m.Switch(parity):
                     for k in range(2):
@@ -267,7 +272,8 @@ class TempDiff(wiring.Component):
             vals = nxt
         b_q, b_j, b_x, b_y, b_real = (vals[n] for n in ("q", "j", "x", "y", "real"))
         b_qp = store.r_data
-        m.d.comb += [store.w_addr.eq(b_j), store.w_data.eq(b_q), store.w_en.eq(s_adv & b_real)]
+        m.d.comb += [store.w_addr.eq(b_j), store.w_data.eq(b_q),
+                     store.w_en.eq(s_adv & b_real & (ref_phase == 0))]
 
         # ---- stage C: a column of each window (rows y-2, y-1, y at column x)
         def lines(value, name):

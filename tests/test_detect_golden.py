@@ -12,6 +12,7 @@ from golden.select import (
     compact_ids,
     detect_clip,
     detect_stream,
+    reference_frame,
     select,
     select_paper,
 )
@@ -20,7 +21,7 @@ from sim.camera import Camera, Intrinsics
 from sim.host import beats_of
 
 SMALL = DEFAULT.replace(width=24, height=12)
-LOOSE = DETECT_DEFAULT.replace(min_area_cm2=0, max_area_cm2=0, thr=8, flat=8)
+LOOSE = DETECT_DEFAULT.replace(min_area_cm2=0, max_area_cm2=0, thr=8, flat=8, min_overlap=1)
 
 
 # ---- parameters
@@ -38,6 +39,10 @@ def test_detect_params_reject_bad_values():
         DetectParams(floor=(1, -2))
     with pytest.raises(TypeError):
         DETECT_DEFAULT.replace(nope=1)
+    with pytest.raises(ValueError):
+        DetectParams(ref_every=0)
+    with pytest.raises(ValueError):
+        DetectParams(ref_every=256)
     assert DETECT_DEFAULT.replace(floor=[5, 6]).floor == (5, 6)
     assert DETECT_DEFAULT.to_dict()["floor"] == []
 
@@ -239,7 +244,7 @@ def test_compact_ids_number_segments_in_raster_order_and_overflow():
     assert (cid.ravel()[255:] == -1).all()
     t = np.zeros(seg.shape, dtype=np.int64)
     sel = select(seg, t, _td(np.ones(seg.shape, bool)), None, p,
-                 dp.replace(min_area_cm2=0, max_area_cm2=0))
+                 dp.replace(min_area_cm2=0, max_area_cm2=0, min_overlap=1))
     assert sel.overflow and sel.segments == 256
     assert sel.mask.ravel()[:255].all() and not sel.mask.ravel()[255:].any()
     assert (sel.seg.ravel()[255:] == p.no_segment).all()
@@ -274,6 +279,24 @@ def test_a_person_who_stops_moving_stays_detected():
         assert (m & ~block).sum() <= 0.1 * block.sum(), k
     no_carry = detect_clip(np.stack(frames), SMALL, LOOSE.replace(carry=False))
     assert not no_carry[40].mask.any()
+
+
+def test_a_slow_mover_is_seen_against_an_older_reference_frame():
+    """A block moving one pixel a frame: between consecutive frames its new column is always an
+    edge (no smooth window), so nothing arrives; against a reference frame rewritten every 4
+    frames it has moved 2-3 pixels, arrives, and is carried through the frames after each
+    rewrite."""
+    frames = np.stack(mover_frames(12, 24, 9, 3, step=1, holes=0))
+    every, one_dp = LOOSE.replace(ref_every=4), LOOSE.replace(ref_every=1)
+    assert [reference_frame(k, every) for k in range(9)] == [None, 0, 0, 0, 0, 4, 4, 4, 4]
+    assert [reference_frame(k, one_dp) for k in range(3)] == [None, 0, 1]
+    assert reference_frame(7, every.replace(rule="paper")) == 6
+    one = detect_clip(frames, SMALL, one_dp)
+    assert not any(s.n_near or s.person_pixels for s in one)
+    four = detect_clip(frames, SMALL, every)
+    assert [s.n_near > 0 for s in four] == [False, False, True, True, True, False, True, True,
+                                            True]
+    assert all(s.person_pixels >= 40 for s in four[2:])      # the block's 8 x 5 pixels
 
 
 def test_detect_stream_follows_the_framing_rule():

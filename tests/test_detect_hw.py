@@ -56,6 +56,22 @@ def test_bad_framing_is_followed():
     check(hw, want, p, DP)
 
 
+def test_reference_frame_every_few_frames():
+    """``ref_every = 3``: only every third frame since reset rewrites the store, padded short
+    frames included; golden differs from the consecutive-frame rule on these beats, so a store
+    rewritten every frame would fail."""
+    p, dp = P24, DP.replace(ref_every=3)
+    good = mover_frames(12, 24, 9, 6, step=1)
+    n = p.pixels
+    d, f, l = framed_beats([(good[0], n, n - 1), (good[1], n, n - 1), (good[2], 40, 39),
+                            *[(g, n, n - 1) for g in good[3:]]])
+    want = detect_stream(d, f, l, p, dp)
+    other = detect_stream(d, f, l, p, DP.replace(ref_every=1))
+    assert any(a.n_near != b.n_near for a, b in zip(want[2], other[2]))
+    hw = run_amaranth(p, dp, d, f, l, len(want[0]), in_gap=0.2, out_stall=0.3, seed=3)
+    check(hw, want, p, dp)
+
+
 def test_segment_overflow_is_flagged():
     """More segments than numbers: the rest are reported as no segment and never the person."""
     p = DEFAULT.replace(width=32, height=20)
