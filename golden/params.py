@@ -199,7 +199,7 @@ class DetectParams:
     flat: int = 24
     flat_prev: bool = True
     invalid_far: bool = True
-    min_overlap: int = 2
+    min_overlap: int = 1
     seed_net: bool = True
     carry: bool = True
     carry_shift: int = 1
