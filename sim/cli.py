@@ -271,8 +271,10 @@ def cmd_synth(args):
     params = _params(args)
     if args.inventory:
         return _inventory(args, params)
-    r = synthesize(args.top, params, args.device, freq_mhz=args.freq,
-                   dp=nominal_detect_params(params))
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, not {args.seed}")
+    r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seed=args.seed,
+                   router=args.router, dp=nominal_detect_params(params))
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
           f"{r['brams']} BRAMs ({r['brams_pct']}%), {r['dsps']} DSPs, "
           f"Fmax {r['fmax_mhz']} MHz")
@@ -655,6 +657,9 @@ def build_parser():
     p.add_argument("--top", default="pcnn")
     p.add_argument("--device", default="LFE5U-85F")
     p.add_argument("--freq", type=float, default=100, help="target clock, MHz (default 100)")
+    p.add_argument("--seed", type=int, default=1, help="nextpnr's placement seed (default 1)")
+    p.add_argument("--router", choices=("router1", "router2"), default="router1",
+                   help="nextpnr's router (default router1, nextpnr's own default)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")
     _geometry(p)
