@@ -166,12 +166,14 @@ class _Ecp5Target:
 
 ECP5 = _Ecp5Target()
 
-#: nextpnr-ecp5's routers (``--router``); router1 is its default.
+#: nextpnr-ecp5's routers (``--router``). router1 is nextpnr's default; ours is router2, which
+#: routed the whole chip at a 70 MHz target in 7 min where router1 had not converged after 40
+#: (docs/chip.md 6).
 ROUTERS = ("router1", "router2")
 
 
 def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, freq_mhz=100,
-               seed=1, router="router1", out_dir=None, log=print, dp=None, tables=None):
+               seed=1, router="router2", out_dir=None, log=print, dp=None, tables=None):
     """Run Yosys ``synth_ecp5`` and nextpnr (placement ``seed``, ``router`` one of
     :data:`ROUTERS`); return the figures as a dict.
 

@@ -658,8 +658,9 @@ def build_parser():
     p.add_argument("--device", default="LFE5U-85F")
     p.add_argument("--freq", type=float, default=100, help="target clock, MHz (default 100)")
     p.add_argument("--seed", type=int, default=1, help="nextpnr's placement seed (default 1)")
-    p.add_argument("--router", choices=("router1", "router2"), default="router1",
-                   help="nextpnr's router (default router1, nextpnr's own default)")
+    p.add_argument("--router", choices=("router1", "router2"), default="router2",
+                   help="nextpnr's router (default router2: it routes the whole chip at 70 MHz "
+                   "in 7 min, where router1, nextpnr's own default, did not converge in 40)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")
     _geometry(p)
