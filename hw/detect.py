@@ -569,6 +569,9 @@ class Select(wiring.Component):
         out = Signal(detect_out_layout(p))
         eadv = Signal()
         ei = Signal(range(P + 1))
+        # ei < P, kept in a register beside ei: the compare's carry chain stays off the path
+        # into the cells' read enables (the chip's slowest path with it, docs/chip.md 6)
+        e_more = Signal(init=1)
         ev = Signal(BankedStore.LATENCY)         # cell reads in flight, one bit per stage
         ej = [Signal(range(P), name=f"ej{k}") for k in range(BankedStore.LATENCY)]
         emitting = state == EMIT
@@ -582,12 +585,12 @@ class Select(wiring.Component):
             m.d.comb += [out_ready.eq(self.o.ready), self.o.valid.eq(out_valid)]
         final = epass if self._passes == 2 else Const(1)
         m.d.comb += eadv.eq(emitting & (~out_valid | out_ready))
-        issue = eadv & (ei < P)
+        issue = eadv & e_more
         with m.If(eadv):
             m.d.sync += [ev.eq(Cat(issue, ev[:-1])), ej[0].eq(ei)]
             m.d.sync += [ej[k].eq(ej[k - 1]) for k in range(1, len(ej))]
             with m.If(issue):
-                m.d.sync += ei.eq(ei + 1)
+                m.d.sync += [ei.eq(ei + 1), e_more.eq(ei != P - 1)]
         c3 = cell(cells.r_data)
         e4_v = Signal()
         e4_i = Signal(range(P))
@@ -638,7 +641,7 @@ class Select(wiring.Component):
             mask.w_addr.eq(e5_i), mask.w_data.eq(person5), mask.w_en.eq(eadv & e5_v),
             self.o.payload.eq(out),
             cells.en.eq(Mux(emitting, eadv, 1)),
-            cells.r_addr.eq(Mux(emitting, Mux(ei < P, ei, 0), s0_addr)),
+            cells.r_addr.eq(Mux(emitting, Mux(e_more, ei, 0), s0_addr)),
             r_rd.addr.eq(c3.cid), r_rd.en.eq(eadv),
         ]
         # The table's one read port: S3's number while collecting, E3's while emitting.
@@ -663,11 +666,13 @@ class Select(wiring.Component):
                     drained = drained & ~st["v"]
                 with m.If(self.pcnn_summary.valid & drained):
                     m.d.sync += [psum.eq(self.pcnn_summary.payload), state.eq(EMIT),
-                                 ei.eq(0), ev.eq(0), out_valid.eq(0), person_n.eq(0)]
+                                 ei.eq(0), e_more.eq(1), ev.eq(0), out_valid.eq(0),
+                                 person_n.eq(0)]
                 m.d.comb += self.pcnn_summary.ready.eq(drained)
             with m.Case(EMIT):
                 with m.If(out_valid & out_ready & out.last & ~final):
-                    m.d.sync += [epass.eq(1), ei.eq(0), ev.eq(0), out_valid.eq(0)]
+                    m.d.sync += [epass.eq(1), ei.eq(0), e_more.eq(1), ev.eq(0),
+                                 out_valid.eq(0)]
                 with m.If(out_valid & out_ready & out.last & final):
                     m.d.comb += self.release.eq(1)
                     m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1),

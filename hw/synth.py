@@ -20,14 +20,13 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
 #: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
 #: frame into frames per second with it. Re-measure after changing a top (docs/chip.md 6 has the
-#: history). ``("top", 4)`` is the current chip's as routed by ``pcnnpose bitstream --board
-#: ulx3s-85f`` (a 25 MHz target, timing met, nextpnr's maximum for that routing): its place and
-#: route at a 100 or 85 MHz target did not converge here (docs/chip.md 6); at that target the
-#: figure moves with the placement by some 10 MHz. The last four-lane chip that routed at a
-#: 100 MHz target (before the register slice, the four-port table, the output overlap and the
-#: label FIFO) ran at 71.21 MHz.
+#: history). ``("top", 4)`` is the current chip's routed at a 70 MHz target with nextpnr's
+#: router2 (``pcnnpose synth --top top --freq 70``, session 9); with router1 that place and
+#: route did not converge, and the bitstream's routing at the board's 25 MHz gave 64.03 MHz for
+#: the chip before the selection's ``e_more`` register (a placement at 25 MHz does not aim for
+#: speed: its figure moves by some 10 MHz).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 64.03}
+                     ("top", 2): 75.82, ("top", 4): 64.56}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))

@@ -171,9 +171,10 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
     assert j["frames"] == 5 and j["warmup_frames"] == 1
     assert "moved_furniture" in j["conditions"]
     assert 0.5 < j["pixel"]["recall"] <= 1 and 0.5 < j["pixel"]["precision"] <= 1
-    # a switch changes the result: with no segment able to seed, nothing is found
+    # a switch changes the result: with no segment able to seed (none is 100 m^2), nothing is
+    # found, and nothing is carried
     assert main(["eval", "--task", "detection", "--data", str(data), "--split", "all",
-                 "--set", "min_overlap=255", "--json", str(out)]) == 0
+                 "--set", "min_area_cm2=1000000", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["pixel"]["recall"] == 0
 
 
