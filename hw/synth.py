@@ -185,8 +185,7 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         raise ValueError(f"unknown router {router!r}; choose from {', '.join(ROUTERS)}")
     size, package, luts_total, ffs_total, ebr_total, dsp_total = DEVICES[device]
     verilog = _verilog(top, params, dp, tables)
-    key = config_hash(top, device, verilog, str(freq_mhz), str(seed),
-                      *([] if router == "router1" else [router]))
+    key = config_hash(top, device, verilog, str(freq_mhz), str(seed), router)
     d = Path(out_dir) if out_dir is not None else BUILD / "synth" / f"{top}-{device}-{key}"
     d.mkdir(parents=True, exist_ok=True)
     (d / f"{top}.v").write_text(verilog)

@@ -262,7 +262,7 @@ def _inventory(args, params):
 
 
 def cmd_synth(args):
-    from hw.synth import DEVICES, synthesize
+    from hw.synth import DEVICES, ROUTERS, synthesize
     from hw.tops import TOPS
     if args.top not in TOPS:
         raise UsageError(f"unknown top {args.top!r}; choose from {', '.join(TOPS)}")
@@ -273,6 +273,8 @@ def cmd_synth(args):
         return _inventory(args, params)
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0, not {args.seed}")
+    if args.router not in ROUTERS:
+        raise UsageError(f"unknown router {args.router!r}; choose from {', '.join(ROUTERS)}")
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seed=args.seed,
                    router=args.router, dp=nominal_detect_params(params))
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
@@ -658,8 +660,9 @@ def build_parser():
     p.add_argument("--device", default="LFE5U-85F")
     p.add_argument("--freq", type=float, default=100, help="target clock, MHz (default 100)")
     p.add_argument("--seed", type=int, default=1, help="nextpnr's placement seed (default 1)")
-    p.add_argument("--router", choices=("router1", "router2"), default="router2",
-                   help="nextpnr's router (default router2: it routes the whole chip at 70 MHz "
+    p.add_argument("--router", default="router2",
+                   help="nextpnr's router, router1 or router2 (default router2: it routes the "
+                   "whole chip at 70 MHz "
                    "in 7 min, where router1, nextpnr's own default, did not converge in 40)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")

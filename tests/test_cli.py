@@ -237,6 +237,7 @@ def test_sim_waves_of_one_frame(tmp_path):
     (["bench", "--train-data", "/nonexistent"], "no such folder"),
     (["synth", "--device", "XC7A35T"], "unknown device"),
     (["synth", "--seed", "-1"], "--seed must be >= 0"),
+    (["synth", "--router", "router3"], "unknown router"),
     (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),
 ])
 def test_bad_usage_is_one_line_and_exit_2(argv, message, capsys):
