@@ -632,31 +632,47 @@ class PcnnEngine(wiring.Component):
             cw = [lstage(f"c{lvl}_{k}", word, v) for k, v in enumerate(cw)]
             sl = [lstage(f"sl{lvl}_{k}", 1, v) for k, v in enumerate(sl)]
             valid = lstage(f"v{lvl}", 1, valid)
-        # Link-test preparation: the T that lane k's left neighbour gets is clip(pt, LO, HI) with
-        # the composite of lanes 0..k-1 (for lane 0: pt itself); clip(v, lo, hi) == x iff
-        # v <= lo == x, or v >= hi == x, or v == x strictly inside.
-        prep = []
+        # Link-test preparation, one group ahead. Lane k's left neighbour gets
+        # clip(pt, LO_k, HI_k), LO/HI the composite of lanes 0..k-1 (for lane 0: pt itself), and
+        # clip(v, lo, hi) == x iff v <= lo == x, or v >= hi == x, or v == x strictly inside. The
+        # previous group's last T (pt) is itself clip(p2, LO, HI) of the group before it (p2:
+        # ``prev`` now, LO/HI: the composite of the group in the last stage now), one of LO, HI
+        # or p2, so each test on pt is a choice among tests on those three, all here a cycle
+        # early: the engine's feedback loop is left with one clamp (the T) and one label
+        # comparison, and the link tests are registers. A group without a left neighbour in
+        # lane 0 (a row's first) does not depend on pt, so the pairing at a sweep's first group
+        # (the last stage holding no group) does not matter.
+        def choose(s_hi, s_lo, on_hi, on_lo, on_p):
+            return Mux(s_hi, on_hi, Mux(s_lo, on_lo, on_p))
+
+        lo_f = [lstage(f"lof_{k}", tb, v) for k, v in enumerate(lo)]
+        hi_f = [lstage(f"hif_{k}", tb, v) for k, v in enumerate(hi)]
+        p2 = prev[N - 1].t
+        lo_g, hi_g = lo_f[N - 1], hi_f[N - 1]        # the last stage's composite (group g - 1)
+        s_lo = p2 < lo_g
+        s_hi = Mux(s_lo, lo_g > hi_g, p2 > hi_g)
+        link = []
         for k in range(N):
             x = cw[k].t
             plo, phi = (Const(0, tb), Const(never, tb)) if k == 0 else (lo[k - 1], hi[k - 1])
-            prep.append((lstage(f"xlo_{k}", 1, x == plo), lstage(f"xhi_{k}", 1, x == phi),
-                         lstage(f"xin_{k}", 1, (plo < x) & (x < phi)),
-                         lstage(f"plo_{k}", tb, plo), lstage(f"phi_{k}", tb, phi)))
-        lo = [lstage(f"lof_{k}", tb, v) for k, v in enumerate(lo)]
-        hi = [lstage(f"hif_{k}", tb, v) for k, v in enumerate(hi)]
+            le = choose(s_hi, s_lo, hi_g <= plo, lo_g <= plo, p2 <= plo)
+            ge = choose(s_hi, s_lo, hi_g >= phi, lo_g >= phi, p2 >= phi)
+            eq = choose(s_hi, s_lo, hi_g == x, lo_g == x, p2 == x)
+            left_is_x = ((x == plo) & le) | ((x == phi) & ge) | ((plo < x) & (x < phi) & eq)
+            link.append(lstage(f"link_{k}", 1, sl[k] & (x != never) & left_is_x))
+        flip = [lstage(f"flip_{k}", 1, lo[k] > hi[k]) for k in range(N)]
+        lo, hi = lo_f, hi_f
         bmin = {rk: lstage(f"bf_{rk[0]}_{rk[1]}", lb, v) for rk, v in bmin.items()}
         cw = [lstage(f"cf_{k}", word, v) for k, v in enumerate(cw)]
-        sl = [lstage(f"slf_{k}", 1, v) for k, v in enumerate(sl)]
         valid = lstage("vf", 1, valid)
 
-        # The last stage.
+        # The last stage: the new T of every lane, clip(pt, lo, hi), as a choice among lo, hi and
+        # pt by two comparisons side by side (``flip``: lo > hi, a register), and the labels.
         pt, pl = prev[N - 1].t, prev[N - 1].lab
-        t_new = [clip(pt, lo[k], hi[k]) for k in range(N)]
-        link = []
+        t_new = []
         for k in range(N):
-            xlo, xhi, xin, plo, phi = prep[k]
-            left_is_x = (xlo & (pt <= plo)) | (xhi & (pt >= phi)) | (xin & (pt == cw[k].t))
-            link.append(sl[k] & (cw[k].t != never) & left_is_x)
+            below = pt < lo[k]
+            t_new.append(choose(Mux(below, flip[k], pt > hi[k]), below, hi[k], lo[k], pt))
         l_new = []
         for k in range(N):
             # The run of lanes ending at k whose links all hold back to lane r.
