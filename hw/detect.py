@@ -493,17 +493,24 @@ class Select(wiring.Component):
         # (Stage k's signals are named s{k}: s0 .. s3.)
         m.d.comb += [ebuf.r_addr.eq(Mux(parity, P, 0) + stage[0]["i"]),
                      mask.r_addr.eq(stage[0]["i"])]
-        root3 = s3["seg"] == s3["i"]
-        none3 = s3["seg"] == p.no_segment
         # Roots numbered in the last four cycles: their cell writes are not visible to the reads
-        # of the pixels just behind them.
+        # of the pixels just behind them. S3's comparisons (is it a root, which of those roots is
+        # its segment's) are made at S2 and registered: the number goes from registers through
+        # one multiplexer to the table's read address.
         hist = [(Signal(name=f"h{k}_v"), Signal(p.seg_bits, name=f"h{k}_idx"),
                  Signal(ib, name=f"h{k}_cid")) for k in range(4)]
+        s2 = stage[2]
+        root3, none3 = Signal(), Signal()
+        hit3 = [Signal(name=f"h{k}_hit") for k in range(4)]
+        m.d.sync += [root3.eq(s2["seg"] == s2["i"]), none3.eq(s2["seg"] == p.no_segment),
+                     hit3[0].eq(s3["v"] & root3 & (s3["i"] == s2["seg"]))]
+        m.d.sync += [hit3[k].eq(hist[k - 1][0] & (hist[k - 1][1] == s2["seg"]))
+                     for k in range(1, 4)]
         new_id = Mux(next_id < NONE, next_id, NONE)
         looked = Signal(ib)
         m.d.comb += looked.eq(cell(cells.r_data).cid)
-        for hv, hidx, hcid in reversed(hist):   # the newest match wins
-            with m.If(hv & (hidx == s3["seg"])):
+        for hit, (hv, hidx, hcid) in reversed(list(zip(hit3, hist))):   # the newest match wins
+            with m.If(hit):
                 m.d.comb += looked.eq(hcid)
         cid3 = Signal(ib)
         m.d.comb += cid3.eq(Mux(root3, new_id, looked))
