@@ -509,7 +509,7 @@ class Select(wiring.Component):
         new_id = Mux(next_id < NONE, next_id, NONE)
         looked = Signal(ib)
         m.d.comb += looked.eq(cell(cells.r_data).cid)
-        for hit, (hv, hidx, hcid) in reversed(list(zip(hit3, hist))):   # the newest match wins
+        for hit, (_, _, hcid) in reversed(list(zip(hit3, hist))):   # the newest match wins
             with m.If(hit):
                 m.d.comb += looked.eq(hcid)
         cid3 = Signal(ib)
