@@ -7,13 +7,18 @@ as the SR4000 reports it) a pixel of row ``v`` at depth ``Z`` lies ``h - Z * k(v
 ``k(v) = cos(p) * (v - cy) / fy + sin(p)``. So "at most ``floor_mm`` above the floor" is
 ``Z >= rows[v]`` with one threshold per row, ``rows[v] = ceil((h - floor_mm) / k(v))`` where
 ``k(v) > 0`` and ``0xFFFF`` (no floor in this row) elsewhere. The table is what the hardware holds.
+
+The same geometry gives the detection's *tall* test (``tall_rows``): which pixels lie at least
+``tall_mm`` above the floor, one stimulus range per row, so that a mover that is not that tall
+anywhere (a moved chair, a ball, a robot vacuum) does not start a person.
 """
 
 import math
 
 import numpy as np
 
-__all__ = ["NO_FLOOR", "FLOOR_MM", "floor_rows", "floor_gate", "clip_floor_rows"]
+__all__ = ["NO_FLOOR", "FLOOR_MM", "floor_rows", "floor_gate", "clip_floor_rows",
+           "tall_rows", "clip_tall_rows", "tall_pixels"]
 
 NO_FLOOR = 0xFFFF
 #: Height above the floor (mm) below which the gate drops a pixel: above the sensor noise at
@@ -21,12 +26,16 @@ NO_FLOOR = 0xFFFF
 FLOOR_MM = 60
 
 
-def floor_rows(height_m, pitch_deg, fy, cy, rows, floor_mm):
-    """Per-row depth thresholds (uint16 mm) of the floor gate."""
+def _check_mounting(height_m, pitch_deg):
     if not (0 < height_m < 10):
         raise ValueError(f"floor: camera height {height_m} m is not plausible")
     if not (-90 < pitch_deg < 90):
         raise ValueError(f"floor: pitch {pitch_deg} deg is not plausible")
+
+
+def floor_rows(height_m, pitch_deg, fy, cy, rows, floor_mm):
+    """Per-row depth thresholds (uint16 mm) of the floor gate."""
+    _check_mounting(height_m, pitch_deg)
     h = height_m * 1000.0 - floor_mm
     c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
     out = np.full(rows, NO_FLOOR, dtype=np.int64)
@@ -55,3 +64,53 @@ def clip_floor_rows(meta, intrinsics, floor_mm=FLOOR_MM):
         return None
     return floor_rows(float(cam["height_m"]), float(cam["pitch_deg"]), intrinsics.fy,
                       intrinsics.cy, intrinsics.height, floor_mm)
+
+
+def tall_rows(height_m, pitch_deg, fy, cy, rows, tall_mm, params):
+    """Per-row stimulus ranges ``(lo, hi)`` of the pixels at least ``tall_mm`` above the floor:
+    a pixel of row ``v`` with stimulus ``s`` (``golden.pcnn.stimulus`` under the PCNN
+    ``params``, 0 = invalid) counts when ``lo <= s <= hi``. The height ``h - Z * k(v)`` (module
+    docstring) reaches ``tall_mm`` where ``Z * k(v) <= h - tall_mm``: up to a depth below the
+    horizon (``k > 0``), from a depth above it when the camera is lower than ``tall_mm``
+    (``k < 0``), everywhere or nowhere otherwise. The depth bound becomes the stimulus of that
+    depth, so the test is exact to the stimulus's 2**shift mm steps; ``(255, 0)``: no pixel."""
+    from .pcnn import stimulus
+    _check_mounting(height_m, pitch_deg)
+    if not 0 < tall_mm < 10000:
+        raise ValueError(f"tall: height {tall_mm} mm is not plausible")
+    room = height_m * 1000.0 - tall_mm
+    c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
+
+    def stim(z_mm):
+        z = min(0xFFFF, max(1, int(z_mm)))
+        return int(stimulus(np.array([z], dtype=np.uint16), params)[0])
+
+    out = []
+    for v in range(rows):
+        k = c * (v - cy) / fy + s
+        if abs(k) <= 1e-9:
+            out.append((1, 255) if room >= 0 else (255, 0))
+        elif k > 0:
+            out.append((stim(math.floor(room / k)), 255) if room > 0 else (255, 0))
+        else:
+            out.append((1, 255) if room >= 0 else (1, stim(math.ceil(room / k))))
+    return tuple(out)
+
+
+def clip_tall_rows(meta, intrinsics, tall_mm, params):
+    """The tall table of a clip from its recorded camera mounting, or () when the clip does not
+    record one or ``tall_mm`` is 0 (the test off)."""
+    cam = meta.get("camera") if isinstance(meta, dict) else None
+    if not tall_mm or not cam or "height_m" not in cam or "pitch_deg" not in cam:
+        return ()
+    return tall_rows(float(cam["height_m"]), float(cam["pitch_deg"]), intrinsics.fy,
+                     intrinsics.cy, intrinsics.height, tall_mm, params)
+
+
+def tall_pixels(s, rows):
+    """Which pixels of a stimulus frame ``s (H, W)`` lie in their row's ``(lo, hi)`` range."""
+    s = np.asarray(s, dtype=np.int64)
+    t = np.asarray(rows, dtype=np.int64)
+    if t.shape != (s.shape[-2], 2):
+        raise ValueError(f"tall: {len(rows)} row ranges for frames of {s.shape[-2]} rows")
+    return (s >= 1) & (s >= t[:, 0:1]) & (s <= t[:, 1:2])

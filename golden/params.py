@@ -186,6 +186,12 @@ class DetectParams:
       mostly inside last frame's mask (a person who stopped moving stays found) but not
       background the person has just uncovered (that appears by getting farther).
 
+    * tall (``tall`` not empty): a seed that has no pixel in last frame's mask (``kept = 0``)
+      must also have a pixel at least ``tall_mm`` above the floor: ``tall`` holds each row's
+      stimulus range of such pixels (``golden.floor.tall_rows``, from the camera mounting like
+      ``floor``; empty: off). A moved chair or box, a rolling ball or a robot vacuum is not
+      that tall; a person who is already found (falling, lying down) is not asked.
+
     ``lo``/``hi`` are ``min_area_cm2``/``max_area_cm2`` (0: off) as pixel counts per firing
     time, ``golden.select.area_bounds`` (``fxfy``: the focal lengths' product, pixels^2).
     Segments are numbered in raster order of their first pixel; past ``max_segments - 1`` of
@@ -213,6 +219,8 @@ class DetectParams:
     floor: tuple = ()
     rule: str = "pixel"
     ref_every: int = 6
+    tall_mm: int = 900
+    tall: tuple = ()
 
     _BOOLS = ("flat_prev", "invalid_far", "seed_net", "carry")
 
@@ -231,6 +239,13 @@ class DetectParams:
                         for x in v):
                     raise TypeError("DetectParams.floor must be a tuple of ints in 0..65535 "
                                     "(one depth threshold per row), or ()")
+            elif f.name == "tall":
+                if not isinstance(v, tuple) or not all(
+                        isinstance(r, tuple) and len(r) == 2 and all(
+                            isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 255
+                            for x in r) for r in v):
+                    raise TypeError("DetectParams.tall must be a tuple of (lo, hi) pairs of ints "
+                                    "in 0..255 (one stimulus range per row), or ()")
             elif not isinstance(v, int) or isinstance(v, bool):
                 raise TypeError(f"DetectParams.{f.name} must be an int, not {v!r}")
         if not 0 <= self.q <= 15:
@@ -256,6 +271,8 @@ class DetectParams:
                 raise ValueError(f"{name} must be in 0..{(1 << 20) - 1}")
         if not 1 <= self.ref_every <= 255:
             raise ValueError(f"ref_every must be in 1..255, not {self.ref_every}")
+        if not 0 <= self.tall_mm < 10000:
+            raise ValueError(f"tall_mm must be in 0..9999 (0: off), not {self.tall_mm}")
         if self.fxfy < 1:
             raise ValueError(f"fxfy must be >= 1, not {self.fxfy}")
         if self.max_segments not in (256, 512, 1024, 2048, 4096):
@@ -283,11 +300,14 @@ class DetectParams:
         d.update(kw)
         if isinstance(d["floor"], list):
             d["floor"] = tuple(int(x) for x in d["floor"])
+        if isinstance(d["tall"], list):
+            d["tall"] = tuple(tuple(int(x) for x in r) for r in d["tall"])
         return DetectParams(**d)
 
     def to_dict(self):
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["floor"] = list(self.floor)
+        d["tall"] = [list(r) for r in self.tall]
         return d
 
 

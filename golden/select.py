@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .floor import floor_gate
+from .floor import floor_gate, tall_pixels
 from .params import DEFAULT, DETECT_DEFAULT
 from .tempdiff import TempDiff, tempdiff
 
@@ -83,11 +83,14 @@ def compact_ids(seg, params=DEFAULT, dp=DETECT_DEFAULT):
     return cid.reshape(np.shape(seg)), keep, bool(roots.size > keep.size)
 
 
-def select(seg, t, td: TempDiff, prev_mask=None, params=DEFAULT, dp=DETECT_DEFAULT):
+def select(seg, t, td: TempDiff, prev_mask=None, params=DEFAULT, dp=DETECT_DEFAULT, s=None):
     """Person mask of frame t from its segmentation ``seg``, firing times ``t`` and temporal
-    difference ``td``; ``prev_mask`` is the previous frame's mask (None: no previous frame)."""
+    difference ``td``; ``prev_mask`` is the previous frame's mask (None: no previous frame);
+    ``s`` the frame's stimulus (needed by the tall test, ``dp.tall``)."""
     if dp.rule != "pixel":
         raise ValueError("select: rule 'paper' needs the previous segmentation; use select_paper")
+    if dp.tall and s is None:
+        raise ValueError("select: the tall test (dp.tall) needs the frame's stimulus s")
     shape = np.shape(seg)
     cid, roots, overflow = compact_ids(seg, params, dp)
     cid = cid.ravel()
@@ -108,9 +111,11 @@ def select(seg, t, td: TempDiff, prev_mask=None, params=DEFAULT, dp=DETECT_DEFAU
     seed = (hit >= dp.min_overlap) & (size >= lo) & (size <= hi)
     if dp.seed_net:
         seed &= hit > gone
+    kept = count(prev_mask) if prev_mask is not None else np.zeros(n, dtype=np.int64)
+    if dp.tall:
+        seed &= (kept > 0) | (count(tall_pixels(s, dp.tall)) > 0)
     carried = np.zeros(n, dtype=bool)
     if dp.carry and prev_mask is not None:
-        kept = count(prev_mask)
         few_gone = ((gone << dp.carry_frac) <= size) if dp.carry_frac else (gone <= dp.carry_gone)
         carried = ((kept << dp.carry_shift) >= size) & few_gone & (size <= hi)
         carried &= ~seed
@@ -155,10 +160,10 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
     out = []
     prev_mask = prev_seg = None
     for k in range(len(gated)):
+        s = stimulus(gated[k], params)
         if pcnn is not None:
             t, seg = pcnn[0][k], pcnn[1][k]
         else:
-            s = stimulus(gated[k], params)
             t = literal(s, params)
             seg = segments(t, s, params)
         ref = reference_frame(k, dp)
@@ -166,7 +171,7 @@ def detect_clip(depth, params=DEFAULT, dp=DETECT_DEFAULT, pcnn=None):
         if dp.rule == "paper":
             sel = select_paper(seg, prev_seg, td, params, dp)
         else:
-            sel = select(seg, t, td, prev_mask, params, dp)
+            sel = select(seg, t, td, prev_mask, params, dp, s)
         out.append(sel)
         prev_mask, prev_seg = sel.mask, seg
     return out

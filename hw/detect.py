@@ -45,6 +45,9 @@ def check_detect(component, params, dp):
     if dp.floor and len(dp.floor) != params.height:
         component._MustUse__silence = True
         raise ValueError(f"floor table has {len(dp.floor)} rows, the frame {params.height}")
+    if dp.tall and len(dp.tall) != params.height:
+        component._MustUse__silence = True
+        raise ValueError(f"tall table has {len(dp.tall)} rows, the frame {params.height}")
     if params.pixels + params.width + 8 >= 1 << 16:
         component._MustUse__silence = True
         raise ValueError("frame too large for the detection stage's 16-bit counters")
@@ -428,7 +431,10 @@ class Select(wiring.Component):
         NONE = dp.max_segments - 1
         cb = max(1, P.bit_length())
         cm = dp.cmax
-        entry = data.StructLayout({"size": cb, "kept": cb, "hit": dp.cbits, "gone": dp.cbits})
+        efields = {"size": cb, "kept": cb, "hit": dp.cbits, "gone": dp.cbits}
+        if dp.tall:
+            efields["tall"] = 1       # a pixel of the segment is tall_mm above the floor
+        entry = data.StructLayout(efields)
         cell = data.StructLayout({"cid": ib, "t": p.t_bits, "s": 8})
         lo_tab, hi_tab = area_bounds(p, dp)
 
@@ -467,17 +473,26 @@ class Select(wiring.Component):
         m.d.comb += self.i.ready.eq(state == COLLECT)
         v0 = self.i.valid & self.i.ready
         i0 = Signal(range(P))
+        x0 = Signal(range(p.width))
+        y0 = Signal(range(p.height))
         with m.If(v0):
             m.d.sync += i0.eq(Mux(inp.last, 0, i0 + 1))
+            with m.If(inp.last):
+                m.d.sync += [x0.eq(0), y0.eq(0)]
+            with m.Elif(x0 == p.width - 1):
+                m.d.sync += [x0.eq(0), y0.eq(y0 + 1)]
+            with m.Else():
+                m.d.sync += x0.eq(x0 + 1)
         # S0 is a register: the input beat straight from the engine's output lane multiplexer,
         # with the cell address it needs already clipped (the address fans out to every bank).
         stage = []
-        prev = dict(v=v0, i=i0, seg=inp.seg, t=inp.t, s=inp.s, last=inp.last)
+        prev = dict(v=v0, i=i0, y=y0, seg=inp.seg, t=inp.t, s=inp.s, last=inp.last)
         s0_addr = Signal(range(P))
         m.d.sync += s0_addr.eq(Mux(inp.seg < P, inp.seg, 0))
         for k in range(0, 4):
             cur = {
                 "v": Signal(name=f"s{k}_v"), "i": Signal(range(P), name=f"s{k}_i"),
+                "y": Signal(range(p.height), name=f"s{k}_y"),
                 "seg": Signal(p.seg_bits, name=f"s{k}_seg"), "t": Signal(p.t_bits, name=f"s{k}_t"),
                 "s": Signal(8, name=f"s{k}_s"),
                 "last": Signal(name=f"s{k}_last"),
@@ -541,6 +556,13 @@ class Select(wiring.Component):
         en3 = ebuf.r_data
         m.d.sync += [v4.eq(s3["v"]), upd4.eq(upd3), root4.eq(root3), cid4.eq(cid3),
                      near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(mask.r_data & have_prev)]
+        tall4 = Signal()
+        if dp.tall:
+            # the pixel is in its row's stimulus range of pixels tall_mm above the floor
+            lo_row = Array([Const(r[0], 8) for r in dp.tall])[s3["y"]]
+            hi_row = Array([Const(r[1], 8) for r in dp.tall])[s3["y"]]
+            s3s = s3["s"]
+            m.d.sync += tall4.eq((s3s != 0) & (s3s >= lo_row) & (s3s <= hi_row))
         # S5: the entry registered out of the block RAM (its clock-to-output stays off the
         # adders), then read-modify-write. The read is two cycles old by then: the writes of
         # the two pixels ahead are forwarded (matches found one stage early, at S4).
@@ -553,6 +575,8 @@ class Select(wiring.Component):
         w1_a = Signal(ib)
         w1_d, w2_d = Signal(entry), Signal(entry)
         f1, f2 = Signal(), Signal()          # S5's entry is the one written 1 / 2 cycles ago
+        tall5 = Signal()
+        m.d.sync += tall5.eq(tall4)
         m.d.sync += [v5.eq(v4), upd5.eq(upd4), root5.eq(root4), cid5.eq(cid4),
                      near5.eq(near4), gone5.eq(gone4), pm5.eq(pm4), old5.eq(t_rd.data),
                      f1.eq(upd5 & (cid5 == cid4)), f2.eq(w1_v & (w1_a == cid4)),
@@ -565,9 +589,13 @@ class Select(wiring.Component):
         with m.If(root5):
             m.d.comb += [new.size.eq(1), new.kept.eq(pm5), new.hit.eq(near5),
                          new.gone.eq(gone5)]
+            if dp.tall:
+                m.d.comb += new.tall.eq(tall5)
         with m.Else():
             m.d.comb += [new.size.eq(old.size + 1), new.kept.eq(old.kept + pm5),
                          new.hit.eq(sat(old.hit, near5)), new.gone.eq(sat(old.gone, gone5))]
+            if dp.tall:
+                m.d.comb += new.tall.eq(old.tall | tall5)
         m.d.comb += [t_wr.addr.eq(cid5), t_wr.data.eq(new), t_wr.en.eq(upd5)]
 
         # ---- emit: E0 (cell read) .. E3 (cell) .. E4 (entry, root read) .. E5 (registered,
@@ -625,6 +653,8 @@ class Select(wiring.Component):
         seed = (got.hit >= dp.min_overlap) & (got.size >= lo) & (got.size <= hi)
         if dp.seed_net:
             seed = seed & (got.hit > got.gone)
+        if dp.tall:
+            seed = seed & ((got.kept != 0) | got.tall)
         person = seed
         if dp.carry:
             if dp.carry_frac:

@@ -83,17 +83,19 @@ def _focal(clip, params):
 
 
 def nominal_detect_params(params):
-    """Detection constants for builds without a clip (Verilog, synthesis): the floor table of a
-    nominal mounting (1.2 m high, pitched down 8 degrees) at the default geometry."""
-    from golden.floor import FLOOR_MM, floor_rows
+    """Detection constants for builds without a clip (Verilog, synthesis): the floor and tall
+    tables of a nominal mounting (1.2 m high, pitched down 8 degrees) at the default
+    geometry."""
+    from golden.floor import FLOOR_MM, floor_rows, tall_rows
     from golden.params import DETECT_DEFAULT
 
     from .camera import Intrinsics
     if (params.width, params.height) != (176, 144):
         return DETECT_DEFAULT
     i = Intrinsics()
-    return DETECT_DEFAULT.replace(floor=tuple(int(x) for x in floor_rows(
-        1.2, 8.0, i.fy, i.cy, i.height, FLOOR_MM)))
+    return DETECT_DEFAULT.replace(
+        floor=tuple(int(x) for x in floor_rows(1.2, 8.0, i.fy, i.cy, i.height, FLOOR_MM)),
+        tall=tall_rows(1.2, 8.0, i.fy, i.cy, i.height, DETECT_DEFAULT.tall_mm, params))
 
 
 def cmd_sim(args):
@@ -132,9 +134,10 @@ def cmd_sim(args):
     dp = DETECT_DEFAULT
     if top != "pcnn":
         from .evaluate import clip_detect_params
-        dp = clip_detect_params(clip, dp) if clip is not None else dp
+        dp = clip_detect_params(clip, dp, params) if clip is not None else dp
         print("floor gate: " + ("on, from the clip's camera mounting" if dp.floor else
-                                "off (no camera mounting recorded)"))
+                                "off (no camera mounting recorded)") + "; tall test: " +
+              (f"on, {dp.tall_mm} mm" if dp.tall else "off"))
     tables = None
     if top == "top":
         fx, fy = _focal(clip, params)

@@ -135,11 +135,16 @@ def segmentations(depth, params):
     return times, segs
 
 
-def clip_detect_params(clip, dp):
-    """``dp`` with the clip's floor table (from its recorded camera mounting), if it has one."""
-    from golden.floor import clip_floor_rows
+def clip_detect_params(clip, dp, params=None):
+    """``dp`` with the clip's floor and tall tables (from its recorded camera mounting; the tall
+    one at ``dp.tall_mm``, in the stimulus of the PCNN ``params``), where it records one."""
+    from golden.floor import clip_floor_rows, clip_tall_rows
+    from golden.params import DEFAULT
     rows = clip_floor_rows(clip.meta, clip.intrinsics)
-    return dp if rows is None else dp.replace(floor=tuple(int(x) for x in rows))
+    if rows is not None:
+        dp = dp.replace(floor=tuple(int(x) for x in rows))
+    return dp.replace(tall=clip_tall_rows(clip.meta, clip.intrinsics, dp.tall_mm,
+                                          DEFAULT if params is None else params))
 
 
 def detection_eval(clips, params, dp, segs=None, progress=False, floor=True):
@@ -160,7 +165,9 @@ def detection_eval(clips, params, dp, segs=None, progress=False, floor=True):
             raise ValueError(f"eval: {path} has frames {clip.depth.shape[2]}x"
                              f"{clip.depth.shape[1]}, parameters say {params.width}x"
                              f"{params.height}")
-        cdp = clip_detect_params(clip, dp) if floor else dp.replace(floor=())
+        cdp = clip_detect_params(clip, dp, params)
+        if not floor:
+            cdp = cdp.replace(floor=())
         sel = detect_clip(clip.depth, params, cdp, pcnn=(segs or {}).get(path))
         cond = clip.meta.get("conditions", {})
         names = [k for k in ("moved_furniture", "second_mover", "still_person") if cond.get(k)]
@@ -186,7 +193,9 @@ def detection_eval(clips, params, dp, segs=None, progress=False, floor=True):
                     "not_scored": "each clip's lead-in frames and its first frame"}
     out["parameters"] = {"pcnn": params.to_dict(),
                          "detect": {**dp.to_dict(), "floor": "per clip, from its camera "
-                                    f"mounting, {FLOOR_MM} mm" if floor else "off"}}
+                                    f"mounting, {FLOOR_MM} mm" if floor else "off",
+                                    "tall": "per clip, from its camera mounting, "
+                                    f"{dp.tall_mm} mm" if dp.tall_mm else "off"}}
     out["seconds"] = round(time.perf_counter() - t0, 2)
     return out
 

@@ -5,7 +5,15 @@ import numpy as np
 import pytest
 from scenes import mover_frames
 
-from golden.floor import NO_FLOOR, clip_floor_rows, floor_gate, floor_rows
+from golden.floor import (
+    NO_FLOOR,
+    clip_floor_rows,
+    clip_tall_rows,
+    floor_gate,
+    floor_rows,
+    tall_pixels,
+    tall_rows,
+)
 from golden.params import DEFAULT, DETECT_DEFAULT, DetectParams
 from golden.select import (
     area_bounds,
@@ -43,8 +51,17 @@ def test_detect_params_reject_bad_values():
         DetectParams(ref_every=0)
     with pytest.raises(ValueError):
         DetectParams(ref_every=256)
+    with pytest.raises(TypeError, match="tall"):
+        DetectParams(tall=((1, 256),))
+    with pytest.raises(TypeError, match="tall"):
+        DetectParams(tall=(1, 2))
+    with pytest.raises(ValueError, match="tall_mm"):
+        DetectParams(tall_mm=-1)
     assert DETECT_DEFAULT.replace(floor=[5, 6]).floor == (5, 6)
     assert DETECT_DEFAULT.to_dict()["floor"] == []
+    tall = DETECT_DEFAULT.replace(tall=[[1, 255], [255, 0]])
+    assert tall.tall == ((1, 255), (255, 0))
+    assert DETECT_DEFAULT.replace(**tall.to_dict()) == tall
 
 
 # ---- floor gate
@@ -78,6 +95,64 @@ def test_clip_floor_rows_from_meta():
     meta = {"camera": {"height_m": 1.1, "pitch_deg": 6.0}}
     assert clip_floor_rows(meta, intr).shape == (intr.height,)
     assert clip_floor_rows({}, intr) is None
+
+
+@pytest.mark.parametrize("height_m, pitch_deg", [(1.3, 9.0), (0.8, 2.0)])
+def test_tall_rows_match_camera_geometry(height_m, pitch_deg):
+    """A pixel counts as tall where it lies 900 mm or more above the floor, by the camera model,
+    to within the stimulus's 32 mm depth steps (a camera lower than 900 mm: above the horizon,
+    from a depth on)."""
+    from golden.pcnn import stimulus
+    intr = Intrinsics()
+    cam = Camera(intrinsics=intr, height_m=height_m, pitch_deg=pitch_deg)
+    rows = tall_rows(height_m, pitch_deg, intr.fy, intr.cy, intr.height, 900, DEFAULT)
+    depths = np.arange(600, 7000, 40)
+    seen = set()
+    for v in range(0, intr.height, 3):
+        s = stimulus(depths.astype(np.uint16), DEFAULT)
+        got = tall_pixels(np.tile(s, (intr.height, 1)), rows)[v]
+        for z_mm, g in zip(depths, got):
+            z = cam.camera_to_world(intr.backproject(intr.width // 2, v, float(z_mm)))[2]
+            if abs(z - 0.9) > 0.035:
+                assert g == (z > 0.9), (v, z_mm, z)
+                seen.add(bool(g))
+    assert seen == {True, False}
+    assert not tall_pixels(np.zeros((intr.height, 3)), rows).any()      # invalid: never
+    meta = {"camera": {"height_m": height_m, "pitch_deg": pitch_deg}}
+    assert clip_tall_rows(meta, intr, 900, DEFAULT) == rows
+    assert clip_tall_rows(meta, intr, 0, DEFAULT) == () == clip_tall_rows({}, intr, 900, DEFAULT)
+    with pytest.raises(ValueError, match="tall"):
+        tall_pixels(np.zeros((4, 3)), rows)
+
+
+def test_a_new_seed_must_be_tall_but_a_found_person_need_not():
+    seg, t = _two_segments()
+    p = DEFAULT.replace(width=8, height=6)
+    s = np.full(seg.shape, 200)
+    s[0, 5] = 230                             # segment 4: one pixel near enough in row 0
+    near = np.zeros(seg.shape, bool)
+    near[3, 1] = near[3, 6] = True            # both arrived
+    tall = tuple([(220, 255)] + [(255, 0)] * 5)
+    dp = LOOSE.replace(carry=False, tall=tall)
+    sel = select(seg, t, _td(near), None, p, dp, s)
+    assert not sel.mask[:, :4].any() and sel.mask[:, 4:].all()
+    assert select(seg, t, _td(near), None, p, dp.replace(tall=()), s).mask.all()
+    prev = np.zeros(seg.shape, bool)
+    prev[5, 0] = True                         # segment 0 was (partly) the person
+    assert select(seg, t, _td(near), prev, p, dp, s).mask.all()
+    with pytest.raises(ValueError, match="stimulus"):
+        select(seg, t, _td(near), None, p, dp)
+
+
+def test_a_short_mover_is_not_a_seed():
+    """The mover of ``mover_frames`` (its pixels' stimulus about 224, from row 2 down) is found
+    when its top rows are in the tall range, and never when they are not."""
+    frames = np.stack(mover_frames(12, 24, 8, 2))
+    top = [(200, 240)] * 4 + [(255, 0)] * 8
+    found = detect_clip(frames, SMALL, LOOSE.replace(tall=tuple(top)))
+    assert all(sel.person_pixels >= 30 for sel in found[2:])
+    short = detect_clip(frames, SMALL, LOOSE.replace(tall=tuple([(230, 240)] * 4 + top[4:])))
+    assert not any(sel.person_pixels for sel in short)
 
 
 # ---- temporal difference

@@ -72,6 +72,23 @@ def test_reference_frame_every_few_frames():
     check(hw, want, p, dp)
 
 
+def test_tall_test_for_new_seeds():
+    """With a tall table the mover's top rows reach (stimulus about 224 from row 2 down) it is
+    found; with one they do not reach it never is (golden says so); the hardware follows."""
+    p = P24
+    frames = mover_frames(12, 24, 6, 2)
+    d, f, l = beats_of(frames)
+    top = [(200, 240)] * 4 + [(255, 0)] * 8
+    for tall, found in ((top, True), ([(226, 240)] * 4 + top[4:], False)):
+        dp = DP.replace(tall=tuple(tall))
+        want = detect_stream(d, f, l, p, dp)
+        assert any(s.person_pixels for s in want[2]) == found
+        hw = run_amaranth(p, dp, d, f, l, len(frames), in_gap=0.2, out_stall=0.3, seed=7)
+        check(hw, want, p, dp)
+    with pytest.raises(ValueError, match="tall table"):
+        Select(p, DP.replace(tall=((1, 255),)))
+
+
 def test_segment_overflow_is_flagged():
     """More segments than numbers: the rest are reported as no segment and never the person."""
     p = DEFAULT.replace(width=32, height=20)
