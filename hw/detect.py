@@ -687,10 +687,16 @@ class Select(wiring.Component):
 
         # ---- control
         m.d.comb += self.pcnn_summary.ready.eq(state == WAITSUM)
+        # A stall is counted a cycle after it happens (the handshakes' ready and valid come
+        # from the neighbouring stages' logic; the counter's adder stays off that path), and
+        # the summary adds the last one.
+        stall_d = Signal()
+        m.d.sync += stall_d.eq(busy & ((collecting & ~self.i.valid) |
+                                       (emitting & out_valid & ~out_ready)))
+        with m.If(stall_d):
+            m.d.sync += stalls.eq(stalls + 1)
         with m.If(busy):
             m.d.sync += cycles.eq(cycles + 1)
-            with m.If((collecting & ~self.i.valid) | (emitting & out_valid & ~out_ready)):
-                m.d.sync += stalls.eq(stalls + 1)
         with m.Switch(state):
             with m.Case(COLLECT):
                 with m.If(v0 & ~busy):
@@ -721,7 +727,7 @@ class Select(wiring.Component):
                         "n_far": cnt.far,
                         "person_pixels": person_n,
                         "segments": next_id, "overflow": overflow,
-                        "d_cycles": cycles + 1, "d_stalls": stalls,
+                        "d_cycles": cycles + 1, "d_stalls": stalls + stall_d,
                     })
                     m.d.sync += [sum_data[name].eq(v) for name, v in fields.items()]
             with m.Case(SUM):
