@@ -112,7 +112,7 @@ def select(seg, t, td: TempDiff, prev_mask=None, params=DEFAULT, dp=DETECT_DEFAU
     if dp.seed_net:
         seed &= hit > gone
     kept = count(prev_mask) if prev_mask is not None else np.zeros(n, dtype=np.int64)
-    if dp.tall:
+    if dp.tall and prev_mask is not None and np.any(prev_mask):
         seed &= (kept > 0) | (count(tall_pixels(s, dp.tall)) > 0)
     carried = np.zeros(n, dtype=bool)
     if dp.carry and prev_mask is not None:

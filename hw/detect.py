@@ -653,8 +653,9 @@ class Select(wiring.Component):
         seed = (got.hit >= dp.min_overlap) & (got.size >= lo) & (got.size <= hi)
         if dp.seed_net:
             seed = seed & (got.hit > got.gone)
+        prev_any = Signal()              # the previous frame's mask has a pixel
         if dp.tall:
-            seed = seed & ((got.kept != 0) | got.tall)
+            seed = seed & ((got.kept != 0) | got.tall | ~prev_any)
         person = seed
         if dp.carry:
             if dp.carry_frac:
@@ -719,7 +720,7 @@ class Select(wiring.Component):
                 with m.If(out_valid & out_ready & out.last & final):
                     m.d.comb += self.release.eq(1)
                     m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1),
-                                 epass.eq(0)]
+                                 epass.eq(0), prev_any.eq(person_n != 0)]
                     cnt = self.counts[parity]
                     fields = {name: psum[name] for name, _ in pcnn_summary_layout}
                     fields.update({

@@ -365,9 +365,10 @@ def _detect_overrides(pairs):
     for pair in pairs:
         name, eq, value = pair.partition("=")
         name = name.strip()
-        if not eq or name not in types or name == "floor":
+        tables = ("floor", "tall")      # per clip, from its camera mounting
+        if not eq or name not in types or name in tables:
             raise UsageError(f"--set {pair!r}: expected NAME=VALUE with NAME one of "
-                             f"{', '.join(n for n in types if n != 'floor')}")
+                             f"{', '.join(n for n in types if n not in tables)}")
         kind = types[name]
         if kind is bool:
             if value.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):

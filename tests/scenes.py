@@ -119,6 +119,20 @@ def mover_frames(h, w, n, seed, *, step=2, floor_rows=3, holes=0.03, still_from=
     return out
 
 
+def short_mover_frames(h, w, n, seed, *, start=3, depth_mm=2200):
+    """:func:`mover_frames` (its block: the person) and a short block three rows high at
+    ``depth_mm`` near the right edge, just above the floor band, that starts moving right one
+    pixel a frame at frame ``start`` (a ball, a robot vacuum)."""
+    out = []
+    rng = np.random.default_rng([seed, 1])
+    for k, d in enumerate(mover_frames(h, w, n, seed)):
+        d = d.astype(np.int64)
+        x0 = w - 8 + max(0, k - start)
+        d[h - 6:h - 3, x0:x0 + 3] = depth_mm + rng.integers(-10, 10, (3, 3))
+        out.append(d.astype(np.uint16))
+    return out
+
+
 def framed_beats(pieces):
     """Beats ``(depth, first, last)`` from pieces, in order: ``(frame, count, last_at)`` sends the
     first ``count`` pixels of ``frame`` with ``first`` on pixel 0 and ``last`` on pixel

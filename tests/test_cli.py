@@ -183,6 +183,7 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
     (["eval", "--task", "detection", "--data", ".", "--set", "nope=1"], "--set"),
     (["eval", "--task", "detection", "--data", ".", "--set", "carry=maybe"], "true or false"),
     (["eval", "--task", "detection", "--data", ".", "--set", "thr=x"], "integer"),
+    (["eval", "--task", "detection", "--data", ".", "--set", "tall=5"], "tall_mm"),
     (["eval", "--task", "parts", "--data", ".", "--model", "/nonexistent.json"],
      "no such model"),
     (["train", "--data", "/nonexistent", "--out", "/tmp/m.json"], "neither a clip file"),

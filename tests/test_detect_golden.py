@@ -3,7 +3,7 @@
 
 import numpy as np
 import pytest
-from scenes import mover_frames
+from scenes import mover_frames, short_mover_frames
 
 from golden.floor import (
     NO_FLOOR,
@@ -125,34 +125,44 @@ def test_tall_rows_match_camera_geometry(height_m, pitch_deg):
         tall_pixels(np.zeros((4, 3)), rows)
 
 
-def test_a_new_seed_must_be_tall_but_a_found_person_need_not():
-    seg, t = _two_segments()
-    p = DEFAULT.replace(width=8, height=6)
+def test_a_new_seed_must_be_tall_once_someone_is_found():
+    p = DEFAULT.replace(width=9, height=6)
+    seg = np.zeros((6, 9), dtype=np.int64)
+    seg[:, 3:6] = 3
+    seg[:, 6:] = 6
+    t = np.full(seg.shape, 5)
     s = np.full(seg.shape, 200)
-    s[0, 5] = 230                             # segment 4: one pixel near enough in row 0
+    s[0, 4] = 230                             # segment 3: one pixel near enough in row 0
     near = np.zeros(seg.shape, bool)
-    near[3, 1] = near[3, 6] = True            # both arrived
+    near[3, 1] = near[3, 4] = True            # segments 0 and 3 arrived
     tall = tuple([(220, 255)] + [(255, 0)] * 5)
-    dp = LOOSE.replace(carry=False, tall=tall)
-    sel = select(seg, t, _td(near), None, p, dp, s)
-    assert not sel.mask[:, :4].any() and sel.mask[:, 4:].all()
-    assert select(seg, t, _td(near), None, p, dp.replace(tall=()), s).mask.all()
+    dp = LOOSE.replace(tall=tall)
     prev = np.zeros(seg.shape, bool)
-    prev[5, 0] = True                         # segment 0 was (partly) the person
+    prev[:, 6:] = True                        # segment 6: last frame's person, carried
+    sel = select(seg, t, _td(near), prev, p, dp, s)
+    assert not sel.mask[:, :3].any() and sel.mask[:, 3:].all()
+    assert select(seg, t, _td(near), prev, p, dp.replace(tall=()), s).mask.all()
+    assert select(seg, t, _td(near), None, p, dp, s).mask[:, :6].all()     # nobody found yet
+    prev[0, 0] = True                         # segment 0 was (partly) the person
     assert select(seg, t, _td(near), prev, p, dp, s).mask.all()
     with pytest.raises(ValueError, match="stimulus"):
         select(seg, t, _td(near), None, p, dp)
 
 
 def test_a_short_mover_is_not_a_seed():
-    """The mover of ``mover_frames`` (its pixels' stimulus about 224, from row 2 down) is found
-    when its top rows are in the tall range, and never when they are not."""
-    frames = np.stack(mover_frames(12, 24, 8, 2))
-    top = [(200, 240)] * 4 + [(255, 0)] * 8
-    found = detect_clip(frames, SMALL, LOOSE.replace(tall=tuple(top)))
-    assert all(sel.person_pixels >= 30 for sel in found[2:])
-    short = detect_clip(frames, SMALL, LOOSE.replace(tall=tuple([(230, 240)] * 4 + top[4:])))
-    assert not any(sel.person_pixels for sel in short)
+    """The person (the block of ``mover_frames``, stimulus about 224 from row 2 down) is found;
+    then a short block starts moving near the floor: with the tall range over the top rows it
+    never joins the mask, without the test it does."""
+    p = DEFAULT.replace(width=32, height=12)
+    frames = np.stack(short_mover_frames(12, 32, 8, 2))
+    short = np.zeros((12, 32), bool)
+    short[:, 22:] = True
+    top = tuple([(200, 240)] * 4 + [(255, 0)] * 8)
+    sels = detect_clip(frames, p, LOOSE.replace(tall=top))
+    assert all(sel.person_pixels >= 30 for sel in sels[2:])
+    assert not any((sel.mask & short).any() for sel in sels)
+    off = detect_clip(frames, p, LOOSE)
+    assert any((sel.mask & short).any() for sel in off)
 
 
 # ---- temporal difference

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from scenes import framed_beats, mover_frames, random_frames
+from scenes import framed_beats, mover_frames, random_frames, short_mover_frames
 
 from golden.floor import NO_FLOOR
 from golden.params import DEFAULT, DETECT_DEFAULT
@@ -73,18 +73,33 @@ def test_reference_frame_every_few_frames():
 
 
 def test_tall_test_for_new_seeds():
-    """With a tall table the mover's top rows reach (stimulus about 224 from row 2 down) it is
-    found; with one they do not reach it never is (golden says so); the hardware follows."""
-    p = P24
-    frames = mover_frames(12, 24, 6, 2)
+    """Once the person (the tall block) is found, a short mover near the floor is not a seed;
+    with nothing tall at all the first seed still starts a person (nobody found yet), and the
+    person stays found (its kept pixels). Golden says so; the hardware follows."""
+    p = DEFAULT.replace(width=32, height=12)
+    frames = short_mover_frames(12, 32, 7, 2)
     d, f, l = beats_of(frames)
-    top = [(200, 240)] * 4 + [(255, 0)] * 8
-    for tall, found in ((top, True), ([(226, 240)] * 4 + top[4:], False)):
-        dp = DP.replace(tall=tuple(tall))
+    short = np.zeros((12, 32), bool)
+    short[:, 22:] = True
+    nothing = [(255, 0)] * 12
+    runs = {
+        "top": DP.replace(tall=tuple([(200, 240)] * 4 + nothing[4:])),
+        # the short block's top row (stimulus about 202) alone: its first pixels are tall
+        "row6": DP.replace(tall=tuple(nothing[:6] + [(190, 215)] + nothing[7:])),
+        # nothing tall and no carry: the person stays a seed by its kept pixels
+        "none": DP.replace(tall=tuple(nothing), carry=False),
+        "all": DP.replace(tall=tuple([(1, 255)] * 12)),
+    }
+    masks = {}
+    for name, dp in runs.items():
         want = detect_stream(d, f, l, p, dp)
-        assert any(s.person_pixels for s in want[2]) == found
+        masks[name] = [s.mask for s in want[2]]
         hw = run_amaranth(p, dp, d, f, l, len(frames), in_gap=0.2, out_stall=0.3, seed=7)
         check(hw, want, p, dp)
+    assert not any((m & short).any() for m in masks["top"] + masks["none"])
+    assert any((m & short).any() for m in masks["all"])
+    assert any((m & short).any() for m in masks["row6"])
+    assert all(m.sum() >= 30 for m in masks["none"][1:])
     with pytest.raises(ValueError, match="tall table"):
         Select(p, DP.replace(tall=((1, 255),)))
 
