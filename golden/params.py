@@ -219,7 +219,7 @@ class DetectParams:
     floor: tuple = ()
     rule: str = "pixel"
     ref_every: int = 6
-    tall_mm: int = 900
+    tall_mm: int = 1000
     tall: tuple = ()
 
     _BOOLS = ("flat_prev", "invalid_far", "seed_net", "carry")
