@@ -20,13 +20,13 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
 #: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
 #: frame into frames per second with it. Re-measure after changing a top (docs/chip.md 6 has the
-#: history). ``("top", 4)`` is the current chip's routed at a 70 MHz target with nextpnr's
-#: router2 (``pcnnpose synth --top top --freq 70``, session 9); with router1 that place and
-#: route did not converge, and the bitstream's routing at the board's 25 MHz gave 64.03 MHz for
-#: the chip before the selection's ``e_more`` register (a placement at 25 MHz does not aim for
-#: speed: its figure moves by some 10 MHz).
+#: history). ``("top", 4)`` is the current chip's routed at a 75 MHz target with nextpnr's
+#: router2 (``pcnnpose synth --top top --freq 75``, session 10, after the PCNN engine's link
+#: tests one group ahead and two cuts in the selection; 64.56 before, at 70 MHz); with router1
+#: that place and route did not converge, and a placement at the board's 25 MHz does not aim for
+#: speed (its figure moves by some 10 MHz).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 64.56}
+                     ("top", 2): 75.82, ("top", 4): 73.13}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
