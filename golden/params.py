@@ -186,11 +186,12 @@ class DetectParams:
       mostly inside last frame's mask (a person who stopped moving stays found) but not
       background the person has just uncovered (that appears by getting farther).
 
-    * tall (``tall`` not empty): a seed that has no pixel in last frame's mask (``kept = 0``)
-      must also have a pixel at least ``tall_mm`` above the floor: ``tall`` holds each row's
-      stimulus range of such pixels (``golden.floor.tall_rows``, from the camera mounting like
-      ``floor``; empty: off). A moved chair or box, a rolling ball or a robot vacuum is not
-      that tall; a person who is already found (falling, lying down) is not asked.
+    * tall (``tall`` not empty): once last frame's mask has a pixel (someone is found), a seed
+      with no pixel in that mask (``kept = 0``) must also have a pixel at least ``tall_mm``
+      above the floor: ``tall`` holds each row's stimulus range of such pixels
+      (``golden.floor.tall_rows``, from the camera mounting like ``floor``; empty: off). A
+      moved chair or box, a rolling ball or a robot vacuum is not that tall; a person who is
+      already found (falling, lying down) is not asked, nor anyone while nobody is found.
 
     ``lo``/``hi`` are ``min_area_cm2``/``max_area_cm2`` (0: off) as pixel counts per firing
     time, ``golden.select.area_bounds`` (``fxfy``: the focal lengths' product, pixels^2).
