@@ -112,6 +112,9 @@ def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):
         raise ToolError(f"{what}: {cmd[0]} not found") from e
     if proc.returncode != 0:
         tail = "\n".join(out.strip().splitlines()[-15:])
+        if not tail:
+            # (Yosys runs with -q: a failure it does not report leaves nothing to show)
+            tail = "(no output; to see more, run it by hand: " + " ".join(map(str, cmd)) + ")"
         where = f" (full log: {log})" if log is not None else ""
         raise ToolError(f"{what} failed with exit {proc.returncode}{where}:\n{tail}")
     return out

@@ -30,3 +30,13 @@ def test_a_failing_tool_reports_the_tail_of_its_output(tmp_path):
     assert log.read_text().splitlines() == [str(i) for i in range(40)]
     with pytest.raises(ToolError, match="exit 5"):
         run_tool(cmd, what="child")                                  # no log: still the tail
+
+
+def test_a_silent_failure_says_so_and_how_to_rerun(tmp_path):
+    """A tool that fails without a word (a Yosys run under -q did once) still gets a message
+    that says what to run."""
+    cmd = [sys.executable, "-c", "import sys; sys.exit(1)"]
+    with pytest.raises(ToolError) as e:
+        run_tool(cmd, log=tmp_path / "quiet.log", what="child")
+    msg = str(e.value)
+    assert "child failed with exit 1" in msg and "no output" in msg and "sys.exit(1)" in msg
