@@ -26,21 +26,29 @@ NO_FLOOR = 0xFFFF
 FLOOR_MM = 60
 
 
-def _check_mounting(height_m, pitch_deg):
+def _row_slopes(height_m, pitch_deg, fy, cy, rows):
+    """``k(v)`` of every row (module docstring), after checking the mounting is plausible."""
     if not (0 < height_m < 10):
         raise ValueError(f"floor: camera height {height_m} m is not plausible")
     if not (-90 < pitch_deg < 90):
         raise ValueError(f"floor: pitch {pitch_deg} deg is not plausible")
+    c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
+    return [c * (v - cy) / fy + s for v in range(rows)]
+
+
+def _mounting(meta):
+    """``(height_m, pitch_deg)`` recorded in a clip's meta, or None."""
+    cam = meta.get("camera") if isinstance(meta, dict) else None
+    if not cam or "height_m" not in cam or "pitch_deg" not in cam:
+        return None
+    return float(cam["height_m"]), float(cam["pitch_deg"])
 
 
 def floor_rows(height_m, pitch_deg, fy, cy, rows, floor_mm):
     """Per-row depth thresholds (uint16 mm) of the floor gate."""
-    _check_mounting(height_m, pitch_deg)
     h = height_m * 1000.0 - floor_mm
-    c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
     out = np.full(rows, NO_FLOOR, dtype=np.int64)
-    for v in range(rows):
-        k = c * (v - cy) / fy + s
+    for v, k in enumerate(_row_slopes(height_m, pitch_deg, fy, cy, rows)):
         if k > 1e-9 and h > 0:
             out[v] = min(NO_FLOOR, math.ceil(h / k))
     return out.astype(np.uint16)
@@ -59,11 +67,10 @@ def floor_gate(depth, rows):
 def clip_floor_rows(meta, intrinsics, floor_mm=FLOOR_MM):
     """The floor table of a clip from its recorded camera mounting (``meta["camera"]``), or None
     when the clip does not record one."""
-    cam = meta.get("camera") if isinstance(meta, dict) else None
-    if not cam or "height_m" not in cam or "pitch_deg" not in cam:
+    mount = _mounting(meta)
+    if mount is None:
         return None
-    return floor_rows(float(cam["height_m"]), float(cam["pitch_deg"]), intrinsics.fy,
-                      intrinsics.cy, intrinsics.height, floor_mm)
+    return floor_rows(*mount, intrinsics.fy, intrinsics.cy, intrinsics.height, floor_mm)
 
 
 def tall_rows(height_m, pitch_deg, fy, cy, rows, tall_mm, params):
@@ -75,19 +82,17 @@ def tall_rows(height_m, pitch_deg, fy, cy, rows, tall_mm, params):
     (``k < 0``), everywhere or nowhere otherwise. The depth bound becomes the stimulus of that
     depth, so the test is exact to the stimulus's 2**shift mm steps; ``(255, 0)``: no pixel."""
     from .pcnn import stimulus
-    _check_mounting(height_m, pitch_deg)
+    slopes = _row_slopes(height_m, pitch_deg, fy, cy, rows)
     if not 0 < tall_mm < 10000:
         raise ValueError(f"tall: height {tall_mm} mm is not plausible")
     room = height_m * 1000.0 - tall_mm
-    c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
 
     def stim(z_mm):
         z = min(0xFFFF, max(1, int(z_mm)))
         return int(stimulus(np.array([z], dtype=np.uint16), params)[0])
 
     out = []
-    for v in range(rows):
-        k = c * (v - cy) / fy + s
+    for k in slopes:
         if abs(k) <= 1e-9:
             out.append((1, 255) if room >= 0 else (255, 0))
         elif k > 0:
@@ -100,11 +105,10 @@ def tall_rows(height_m, pitch_deg, fy, cy, rows, tall_mm, params):
 def clip_tall_rows(meta, intrinsics, tall_mm, params):
     """The tall table of a clip from its recorded camera mounting, or () when the clip does not
     record one or ``tall_mm`` is 0 (the test off)."""
-    cam = meta.get("camera") if isinstance(meta, dict) else None
-    if not tall_mm or not cam or "height_m" not in cam or "pitch_deg" not in cam:
+    mount = _mounting(meta)
+    if not tall_mm or mount is None:
         return ()
-    return tall_rows(float(cam["height_m"]), float(cam["pitch_deg"]), intrinsics.fy,
-                     intrinsics.cy, intrinsics.height, tall_mm, params)
+    return tall_rows(*mount, intrinsics.fy, intrinsics.cy, intrinsics.height, tall_mm, params)
 
 
 def tall_pixels(s, rows):

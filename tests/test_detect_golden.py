@@ -107,10 +107,11 @@ def test_tall_rows_match_camera_geometry(height_m, pitch_deg):
     cam = Camera(intrinsics=intr, height_m=height_m, pitch_deg=pitch_deg)
     rows = tall_rows(height_m, pitch_deg, intr.fy, intr.cy, intr.height, 900, DEFAULT)
     depths = np.arange(600, 7000, 40)
+    every = tall_pixels(np.tile(stimulus(depths.astype(np.uint16), DEFAULT), (intr.height, 1)),
+                        rows)
     seen = set()
     for v in range(0, intr.height, 3):
-        s = stimulus(depths.astype(np.uint16), DEFAULT)
-        got = tall_pixels(np.tile(s, (intr.height, 1)), rows)[v]
+        got = every[v]
         for z_mm, g in zip(depths, got):
             z = cam.camera_to_world(intr.backproject(intr.width // 2, v, float(z_mm)))[2]
             if abs(z - 0.9) > 0.035:
