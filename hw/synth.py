@@ -24,7 +24,8 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: router2 (``pcnnpose synth --top top --freq 75``, session 10, after the PCNN engine's link
 #: tests one group ahead and two cuts in the selection; 64.56 before, at 70 MHz); with router1
 #: that place and route did not converge, and a placement at the board's 25 MHz does not aim for
-#: speed (its figure moves by some 10 MHz).
+#: speed (its figure moves by some 10 MHz). The same netlist at seeds 2 and 3 routes at 58.5 and
+#: 66.6 MHz (session 11): the figure is seed 1's.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 73.13}
 
