@@ -15,6 +15,7 @@ Builds are cached under ``build/`` by a hash of everything that goes into them.
 import hashlib
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -114,7 +115,7 @@ def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):
         tail = "\n".join(out.strip().splitlines()[-15:])
         if not tail:
             # (Yosys runs with -q: a failure it does not report leaves nothing to show)
-            tail = "(no output; to see more, run it by hand: " + " ".join(map(str, cmd)) + ")"
+            tail = f"(no output; to see more, run it by hand: {shlex.join(map(str, cmd))})"
         where = f" (full log: {log})" if log is not None else ""
         raise ToolError(f"{what} failed with exit {proc.returncode}{where}:\n{tail}")
     return out

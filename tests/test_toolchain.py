@@ -1,5 +1,6 @@
 """``hw.toolchain.run_tool``: the build tools' logs and errors."""
 
+import shlex
 import sys
 
 import pytest
@@ -40,3 +41,6 @@ def test_a_silent_failure_says_so_and_how_to_rerun(tmp_path):
         run_tool(cmd, log=tmp_path / "quiet.log", what="child")
     msg = str(e.value)
     assert "child failed with exit 1" in msg and "no output" in msg and "sys.exit(1)" in msg
+    # the command can be pasted into a shell: its arguments come back as they were
+    shown = msg.split("run it by hand: ", 1)[1].rstrip(")")
+    assert shlex.split(shown) == cmd
