@@ -264,6 +264,24 @@ def _inventory(args, params):
     return 0
 
 
+def _seed_list(text):
+    """``--seeds``: ``1,2,3``, ``1-5`` or a mix, distinct integers >= 0."""
+    seeds = []
+    for part in text.split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            rng = range(int(lo), int(hi) + 1) if sep else [int(part)]
+        except ValueError:
+            raise UsageError(f"--seeds takes seeds >= 0 like 1,2,3 or 1-5, not {text!r}") from None
+        if sep and int(hi) < int(lo):
+            raise UsageError(f"--seeds: empty range {part!r}")
+        seeds.extend(rng)
+    if len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds lists a seed twice: {text!r}")
+    return seeds
+
+
 def cmd_synth(args):
     from hw.synth import DEVICES, ROUTERS, synthesize
     from hw.tops import TOPS
@@ -274,16 +292,31 @@ def cmd_synth(args):
     params = _params(args)
     if args.inventory:
         return _inventory(args, params)
-    if args.seed < 0:
-        raise UsageError(f"--seed must be >= 0, not {args.seed}")
+    if args.seed is not None and args.seeds is not None:
+        raise UsageError("give --seed N or --seeds LIST, not both")
+    if args.seeds is not None:
+        seeds = _seed_list(args.seeds)
+    else:
+        seeds = [1 if args.seed is None else args.seed]
+        if seeds[0] < 0:
+            raise UsageError(f"--seed must be >= 0, not {seeds[0]}")
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, not {args.jobs}")
     if args.router not in ROUTERS:
         raise UsageError(f"unknown router {args.router!r}; choose from {', '.join(ROUTERS)}")
-    r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seed=args.seed,
-                   router=args.router, dp=nominal_detect_params(params))
+    if args.freq <= 0:
+        raise UsageError(f"--freq must be > 0 MHz, not {args.freq:g}")
+    r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seeds=seeds,
+                   jobs=args.jobs, router=args.router, dp=nominal_detect_params(params))
+    if len(r["placements"]) > 1:
+        figs = ", ".join(f"seed {q['seed']}: {q['fmax_mhz']}" for q in r["placements"])
+        print(f"placements at a {args.freq:g} MHz target ({args.router}): {figs} MHz; "
+              f"best: seed {r['seed']}")
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
           f"{r['brams']} BRAMs ({r['brams_pct']}%), {r['dsps']} DSPs, "
-          f"Fmax {r['fmax_mhz']} MHz")
-    print(f"yosys {r['yosys_seconds']} s, nextpnr {r['nextpnr_seconds']} s; reports in "
+          f"Fmax {r['fmax_mhz']} MHz (seed {r['seed']})")
+    cached = " (netlist cached)" if r["yosys_cached"] else ""
+    print(f"yosys {r['yosys_seconds']} s{cached}, nextpnr {r['nextpnr_seconds']} s; reports in "
           f"{r['report_dir']}")
     _write_json(args.json, r)
     return 0
@@ -663,7 +696,14 @@ def build_parser():
     p.add_argument("--top", default="pcnn")
     p.add_argument("--device", default="LFE5U-85F")
     p.add_argument("--freq", type=float, default=100, help="target clock, MHz (default 100)")
-    p.add_argument("--seed", type=int, default=1, help="nextpnr's placement seed (default 1)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="nextpnr's placement seed (default 1)")
+    p.add_argument("--seeds", default=None, metavar="LIST",
+                   help="place and route at each of these seeds (e.g. 1,2,3 or 1-5) from one "
+                   "Yosys netlist and report the best: one seed's Fmax can be 15 MHz off "
+                   "another's (docs/chip.md 6)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="placements run at once with --seeds (default 1; each takes a core)")
     p.add_argument("--router", default="router2",
                    help="nextpnr's router, router1 or router2 (default router2: it routes the "
                    "whole chip at 70 MHz "

@@ -239,6 +239,12 @@ def test_sim_waves_of_one_frame(tmp_path):
     (["synth", "--device", "XC7A35T"], "unknown device"),
     (["synth", "--seed", "-1"], "--seed must be >= 0"),
     (["synth", "--router", "router3"], "unknown router"),
+    (["synth", "--seeds", "1,2,1"], "lists a seed twice"),
+    (["synth", "--seeds", "1,x"], "--seeds takes seeds >= 0"),
+    (["synth", "--seeds", "4-2"], "empty range"),
+    (["synth", "--seeds", "1,2", "--seed", "3"], "not both"),
+    (["synth", "--seeds", "1,2", "--jobs", "0"], "--jobs must be >= 1"),
+    (["synth", "--freq", "0"], "--freq must be > 0"),
     (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),
 ])
 def test_bad_usage_is_one_line_and_exit_2(argv, message, capsys):
