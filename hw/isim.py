@@ -3,6 +3,7 @@ generated Verilog testbench that streams a whole clip from a file (seeded input 
 stalls, xorshift32) and writes every output beat to files. Slower than Verilator; for small
 checks and a second opinion on the same Verilog."""
 
+import os
 import shutil
 import subprocess
 import tempfile
@@ -151,8 +152,11 @@ class IcarusSim:
             (self.dir / "tb.v").write_text(_TESTBENCH.format(
                 top=top, iw=depth_in_layout.size, ow=self.out_layout.size,
                 sw=self.sum_layout.size))
-            run_tool(["iverilog", "-g2012", "-o", str(self.vvp), "tb.v", f"{top}.v"],
+            # compiled under another name, renamed when done (a stopped build leaves no model)
+            partial = self.dir / "sim.vvp.partial"
+            run_tool(["iverilog", "-g2012", "-o", str(partial), "tb.v", f"{top}.v"],
                      cwd=self.dir, log=self.dir / "build.log", what="iverilog")
+            os.replace(partial, self.vvp)
             self.build_seconds = time.time() - t
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,

@@ -2,6 +2,7 @@
 takes a whole clip per call. Builds are cached per configuration under ``build/verilator``."""
 
 import json
+import os
 import subprocess
 import tempfile
 import time
@@ -130,14 +131,17 @@ class VerilatorSim:
         cmd = ["verilator", "--cc", "--exe", "--build", "-j", "2", "--prefix", "Vtop",
                "--top-module", self.top, *VERILATOR_ARGS, "-O3",
                "-CFLAGS", f"-O2 -DSUM_WORDS={sum_words}",
-               str(v), str(HARNESS), "-o", "harness", "--Mdir", str(self.dir / "obj")]
+               str(v), str(HARNESS), "-o", "harness.partial", "--Mdir", str(self.dir / "obj")]
         if self.trace == "fst":
             _check_lz4()
             cmd.insert(1, "--trace-fst")
         elif self.trace == "vcd":
             cmd.insert(1, "--trace")
+        # linked under another name and renamed when the build has finished: a build stopped
+        # while linking must not leave an executable the next run takes for a finished model
         run_tool(cmd, cwd=self.dir, env=verilator_env(), log=self.dir / "build.log",
                  what="verilator build")
+        os.replace(self.dir / "obj" / "harness.partial", self.exe)
         self.build_seconds = time.time() - t
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,

@@ -2,6 +2,7 @@
 
 import shlex
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -44,3 +45,32 @@ def test_a_silent_failure_says_so_and_how_to_rerun(tmp_path):
     # the command can be pasted into a shell: its arguments come back as they were
     shown = msg.split("run it by hand: ", 1)[1].rstrip(")")
     assert shlex.split(shown) == cmd
+
+
+@pytest.mark.parametrize("backend", ["verilator", "icarus"])
+def test_a_build_stopped_midway_leaves_no_model(tmp_path, monkeypatch, backend):
+    """The simulators' builds are cached by the existence of the model; a build that fails or
+    is stopped after the compiler began writing its output must not leave a file there that the
+    next run takes for a finished model."""
+    import hw.isim
+    import hw.vsim
+    from golden.params import DEFAULT
+    mod, cls = (hw.vsim, hw.vsim.VerilatorSim) if backend == "verilator" else (
+        hw.isim, hw.isim.IcarusSim)
+    calls = []
+
+    def stopped(cmd, *, cwd=None, env=None, log=None, what=None):
+        calls.append(what)
+        out = Path(cmd[cmd.index("-o") + 1])
+        out = out if out.is_absolute() else Path(cwd) / "obj" / out
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text("half a model")
+        raise ToolError(f"{what} stopped")
+
+    monkeypatch.setattr(mod, "BUILD", tmp_path)
+    monkeypatch.setattr(mod, "run_tool", stopped)
+    params = DEFAULT.replace(width=18, height=6)
+    for attempt in (1, 2):
+        with pytest.raises(ToolError):
+            cls("pcnn", params, log=None)
+        assert len(calls) == attempt            # the second run builds again
