@@ -287,8 +287,9 @@ def build_specs(preset: str, seed: int, mocap: str | None, clips: int | None,
         raise ValueError("render: --lead-in must be >= 0")
     mocap_dir = resolve_mocap(mocap)
     if preset == "demo":
-        if not mocap_dir.is_dir():
-            print(f"note: mocap folder {mocap_dir} not found; demo uses procedural motion only",
+        if not bvh_files(mocap_dir):
+            why = "has no .bvh files" if mocap_dir.is_dir() else "not found"
+            print(f"note: mocap folder {mocap_dir} {why}; demo uses procedural motion only",
                   file=sys.stderr)
             mocap_dir = None
         specs = demo_specs(seed, mocap_dir, frames)

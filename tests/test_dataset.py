@@ -127,6 +127,20 @@ def test_bad_render_arguments(tmp_path):
         build_specs("big", 0, None, None, None)
 
 
+def test_demo_without_bvh_files_says_so(tmp_path, capsys):
+    """A mocap folder that is missing or holds no BVH file: the demo renders procedural motion
+    only and says why on stderr (an empty folder used to pass without a word)."""
+    (tmp_path / "notes.txt").write_text("")
+    specs, mocap = build_specs("demo", 0, str(tmp_path), None, None)
+    assert mocap is None and not any(s.bvh for s in specs)
+    assert "has no .bvh files" in capsys.readouterr().err
+    build_specs("demo", 0, str(tmp_path / "none"), None, None)
+    assert "not found" in capsys.readouterr().err
+    (tmp_path / "002_01.bvh").write_text("")
+    specs, mocap = build_specs("demo", 0, str(tmp_path), None, None)
+    assert mocap == tmp_path and any(s.bvh == "002_01.bvh" for s in specs)
+
+
 def test_paper_preset_split(tmp_path):
     for i in range(12):
         (tmp_path / f"{i:03d}_01.bvh").write_text("")
