@@ -833,15 +833,17 @@ def main(argv=None):
     args = ap.parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, FrameError, ValueError, OSError) as e:
-        print(f"pcnnpose {args.command}: {e}", file=sys.stderr)
-        return 2
-    except ToolError as e:
-        print(f"pcnnpose {args.command}: {e}", file=sys.stderr)
-        return 2
     except TimeoutError as e:
+        # (before OSError, of which TimeoutError is a subclass)
         print(f"pcnnpose {args.command}: hardware did not finish: {e}", file=sys.stderr)
         return 1
+    except OSError as e:
+        what = f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)
+        print(f"pcnnpose {args.command}: {what}", file=sys.stderr)
+        return 2
+    except (UsageError, FrameError, ValueError, ToolError) as e:
+        print(f"pcnnpose {args.command}: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"pcnnpose {args.command}: interrupted", file=sys.stderr)
         return 130

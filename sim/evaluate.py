@@ -71,7 +71,7 @@ def clip_paths(data: str | Path, split: str | None) -> ClipSet:
     elif data.is_dir():
         paths = sorted(data.glob("*.npz"))
         if not paths:
-            raise ValueError(f"eval: no .npz clips in {data}")
+            raise ValueError(f"no .npz clips in {data}")
     else:
         raise ValueError(f"eval: {data} is neither a clip file nor a folder")
     out = []

@@ -306,3 +306,24 @@ def test_eval_reads_each_clip_only_when_it_is_reached(tmp_path, monkeypatch):
              meta=np.array(json.dumps({"split": "test"})))
     with pytest.raises(ValueError, match="no ground truth"):
         clip_paths(data, "test")
+
+
+def test_a_hang_is_reported_as_one_and_exits_1(monkeypatch, capsys):
+    """A simulator that runs out of cycles raises TimeoutError, itself an OSError: it must
+    reach its own message and exit code, not the file-error one."""
+    import sim.cli
+
+    def hangs(args):
+        raise TimeoutError("only 1 of 2 frames came out in 5000 cycles")
+
+    monkeypatch.setattr(sim.cli, "cmd_soak", hangs)
+    assert main(["soak"]) == 1
+    err = capsys.readouterr().err
+    assert "hardware did not finish: only 1 of 2 frames" in err
+
+
+def test_a_file_error_names_the_file(capsys):
+    assert main(["verilog", "--out", "/proc/pcnnpose-no-such/dir", "--top", "pcnn"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("pcnnpose verilog: /proc/pcnnpose-no-such") and "Errno" not in err
+    assert "No such file or directory" in err and len(err.splitlines()) == 1
