@@ -826,12 +826,33 @@ def build_parser():
     return ap
 
 
+def _check_outputs(args):
+    """A ``--json`` file that cannot be written is reported before the work, not after an
+    hour of it."""
+    path = getattr(args, "json", None)
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise UsageError(f"--json {path} is a folder")
+    existed = path.exists()
+    try:
+        with open(path, "a"):
+            pass
+    except OSError as e:
+        raise UsageError(f"--json {path}: cannot write ({e.strerror})") from None
+    if not existed:
+        path.unlink()
+
+
 def main(argv=None):
     from golden.pcnn import FrameError
     from hw.toolchain import ToolError
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
+        _check_outputs(args)
         return args.func(args)
     except TimeoutError as e:
         # (before OSError, of which TimeoutError is a subclass)
