@@ -24,14 +24,28 @@ def _rate(fn, items):
     return len(items) / (time.perf_counter() - t)
 
 
+def _seed_note(s):
+    spread = s.get("fmax_mhz_seeds")
+    if not spread:
+        return ""
+    figs = sorted(v for v in spread.values() if v is not None)
+    return (f" (best of {len(spread)} nextpnr seeds, seed {s.get('seed')}; the others "
+            f"{figs[0]}-{figs[-2]} MHz)") if len(figs) > 1 else ""
+
+
 def _synth_figures(path):
     """Resources from a ``pcnnpose synth --top top --json FILE`` result, if there is one."""
     p = Path(path)
     if not p.exists():
         return None
     r = json.loads(p.read_text())
-    keys = ("luts", "ffs", "brams", "dsps", "fmax_mhz", "luts_pct", "brams_pct", "device")
-    return {k: r.get(k) for k in keys} | {"source": str(p)}
+    keys = ("luts", "ffs", "brams", "dsps", "fmax_mhz", "luts_pct", "brams_pct", "device",
+            "seed")
+    out = {k: r.get(k) for k in keys} | {"source": str(p)}
+    seeds = [q["fmax_mhz"] for q in r.get("placements", []) if q.get("fmax_mhz") is not None]
+    if len(seeds) > 1:      # pcnnpose synth --seeds: the spread over the placements
+        out["fmax_mhz_seeds"] = {str(q["seed"]): q["fmax_mhz"] for q in r["placements"]}
+    return out
 
 
 def run_bench(frames=8, seed=1, log=print, synth_json="build/synth-top.json", train_data=None):
@@ -164,7 +178,7 @@ def markdown(res):
         s = res["resources"]
         rows.insert(3, ("resources (LFE5U-85F)", f"{s['luts']} LUTs ({s['luts_pct']} %), "
                         f"{s['ffs']} FFs, {s['brams']} BRAMs ({s['brams_pct']} %), "
-                        f"{s['dsps']} DSPs; Fmax {s['fmax_mhz']} MHz"))
+                        f"{s['dsps']} DSPs; Fmax {s['fmax_mhz']} MHz" + _seed_note(s)))
     if "training" in res:
         t = res["training"]
         rows.append(("training the part tree (6 layers)", f"{t['seconds']} s for "

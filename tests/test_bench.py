@@ -28,3 +28,29 @@ def test_markdown_table_has_every_figure():
         assert text in t
     del res["resources"], res["training"]
     assert len(markdown(res).strip().splitlines()) == 9
+
+
+def test_resources_of_a_several_seed_synthesis(tmp_path):
+    """``pcnnpose synth --seeds``: the bench names the best seed and the others' spread."""
+    import json
+
+    from sim.bench import _synth_figures
+    p = tmp_path / "synth-top.json"
+    p.write_text(json.dumps({
+        "luts": 19651, "ffs": 14350, "brams": 207, "dsps": 9, "fmax_mhz": 73.13, "seed": 1,
+        "luts_pct": 23.5, "brams_pct": 99.5, "device": "LFE5U-85F",
+        "placements": [{"seed": 1, "fmax_mhz": 73.13}, {"seed": 2, "fmax_mhz": 58.5},
+                       {"seed": 3, "fmax_mhz": 66.6}]}))
+    s = _synth_figures(p)
+    assert s["fmax_mhz_seeds"] == {"1": 73.13, "2": 58.5, "3": 66.6} and s["seed"] == 1
+    res = {"chip": {"cycles_per_pixel_mean": {"pcnn": 1}, "cycles_per_pixel_max": {"pcnn": 1},
+                    "interval_cycles_per_pixel": 1, "steady_interval_cycles_per_pixel": 1,
+                    "fps_at_fmax": 1, "fps_at_fmax_worst_frame": 1, "fmax_mhz": 1,
+                    "cosim_frames_per_s": 1},
+           "pcnn": {"cycles_per_pixel_mean": 1, "cycles_per_pixel_max": 1,
+                    "cosim_frames_per_s": 1},
+           "golden": {"whole_chip_frames_per_s": 1, "literal_pcnn_frames_per_s": 1,
+                      "sweep_model_frames_per_s": 1},
+           "render": {"render_frames_per_s": 1}, "resources": s}
+    assert "Fmax 73.13 MHz (best of 3 nextpnr seeds, seed 1; the others 58.5-66.6 MHz)" in \
+        markdown(res)
