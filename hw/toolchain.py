@@ -91,26 +91,32 @@ def design_sources():
     return sorted((REPO / "hw").glob("*.py")) + sorted((REPO / "golden").glob("*.py"))
 
 
-def run_tool(cmd, *, cwd=None, env=None, log=None, what=None):
+def run_tool(cmd, *, cwd=None, env=None, log=None, what=None, timeout=None):
     """Run a build tool; on failure raise :class:`ToolError` with the tail of its output.
     ``cmd[0]`` names a console script, found with :func:`tool_path` unless it is ``verilator``
-    (whose folder :func:`verilator_env` puts on ``PATH``)."""
+    (whose folder :func:`verilator_env` puts on ``PATH``). ``timeout`` (seconds): the tool is
+    stopped after that long and :class:`ToolError` says so."""
     what = what or Path(cmd[0]).name
     if cmd[0] != "verilator" and "/" not in cmd[0]:
         cmd = [tool_path(cmd[0]), *cmd[1:]]
     try:
         if log is None:
             proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True)
+                                  stderr=subprocess.STDOUT, text=True, timeout=timeout)
             out = proc.stdout
         else:
             # Written while the tool runs, so a build stopped by hand or by a timeout still
             # shows how far it got (a place and route can take most of an hour).
             with open(log, "w") as f:
-                proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT)
+                proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                      timeout=timeout)
             out = Path(log).read_text(errors="replace")
     except FileNotFoundError as e:
         raise ToolError(f"{what}: {cmd[0]} not found") from e
+    except subprocess.TimeoutExpired:
+        where = f" (its log so far: {log})" if log is not None else ""
+        raise ToolError(f"{what} did not finish in {timeout:g} s and was stopped{where}") \
+            from None
     if proc.returncode != 0:
         tail = "\n".join(out.strip().splitlines()[-15:])
         if not tail:

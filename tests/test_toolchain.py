@@ -74,3 +74,11 @@ def test_a_build_stopped_midway_leaves_no_model(tmp_path, monkeypatch, backend):
         with pytest.raises(ToolError):
             cls("pcnn", params, log=None)
         assert len(calls) == attempt            # the second run builds again
+
+
+def test_a_tool_that_runs_too_long_is_stopped(tmp_path):
+    log = tmp_path / "nextpnr.log"
+    cmd = [sys.executable, "-c", "import time; print('routing', flush=True); time.sleep(30)"]
+    with pytest.raises(ToolError, match=r"child did not finish in 0.5 s and was stopped"):
+        run_tool(cmd, log=log, what="child", timeout=0.5)
+    assert log.read_text() == "routing\n"           # the log so far is kept
