@@ -20,17 +20,17 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
            "report_figures", "best_placement", "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS",
            "LUTRAM_DEPTH"]
 
-#: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F (nextpnr seed 1), as last
-#: measured with ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per
-#: frame into frames per second with it. Re-measure after changing a top (docs/chip.md 6 has the
-#: history). ``("top", 4)`` is the current chip's routed at a 75 MHz target with nextpnr's
-#: router2 (``pcnnpose synth --top top --freq 75``, session 10, after the PCNN engine's link
-#: tests one group ahead and two cuts in the selection; 64.56 before, at 70 MHz); with router1
-#: that place and route did not converge, and a placement at the board's 25 MHz does not aim for
-#: speed (its figure moves by some 10 MHz). The same netlist at seeds 2 and 3 routes at 58.5 and
-#: 66.6 MHz (session 11): the figure is seed 1's.
+#: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F, as last measured with
+#: ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per frame into frames
+#: per second with it. Re-measure after changing a top (docs/chip.md 6 has the history).
+#: ``("top", 4)`` is the chip as it ships, routed at a 75 MHz target with nextpnr's router2, the
+#: best of five placement seeds (``pcnnpose synth --top top --freq 75 --seeds 1-5 --jobs 2
+#: --timeout 25``, session 12): seed 3 68.98, seed 2 63.74; seeds 1, 4 and 5 did not converge
+#: (router2's overuse rising after some 20-40 iterations). The 73.13 recorded before (session 10,
+#: seed 1) was a netlist from before the tall test's default of 1000 mm, whose only difference is
+#: that test's per-row table: one seed's figure, not the design's.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 73.13}
+                     ("top", 2): 75.82, ("top", 4): 68.98}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))

@@ -28,9 +28,16 @@ def _seed_note(s):
     spread = s.get("fmax_mhz_seeds")
     if not spread:
         return ""
-    figs = sorted(v for v in spread.values() if v is not None)
-    return (f" (best of {len(spread)} nextpnr seeds, seed {s.get('seed')}; the others "
-            f"{figs[0]}-{figs[-2]} MHz)") if len(figs) > 1 else ""
+    best = str(s.get("seed"))
+    others = sorted(v for k, v in spread.items() if k != best and v is not None)
+    unfinished = sum(v is None for v in spread.values())
+    parts = []
+    if others:
+        parts.append(f"the others {others[0]}" + (f"-{others[-1]}" if len(others) > 1 else "")
+                     + " MHz")
+    if unfinished:
+        parts.append(f"{unfinished} did not finish")
+    return f" (best of {len(spread)} nextpnr seeds, seed {best}; {', '.join(parts)})"
 
 
 def _synth_figures(path):
@@ -42,8 +49,7 @@ def _synth_figures(path):
     keys = ("luts", "ffs", "brams", "dsps", "fmax_mhz", "luts_pct", "brams_pct", "device",
             "seed")
     out = {k: r.get(k) for k in keys} | {"source": str(p)}
-    seeds = [q["fmax_mhz"] for q in r.get("placements", []) if q.get("fmax_mhz") is not None]
-    if len(seeds) > 1:      # pcnnpose synth --seeds: the spread over the placements
+    if len(r.get("placements", [])) > 1:      # pcnnpose synth --seeds: the spread
         out["fmax_mhz_seeds"] = {str(q["seed"]): q["fmax_mhz"] for q in r["placements"]}
     return out
 

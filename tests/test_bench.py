@@ -40,9 +40,11 @@ def test_resources_of_a_several_seed_synthesis(tmp_path):
         "luts": 19651, "ffs": 14350, "brams": 207, "dsps": 9, "fmax_mhz": 73.13, "seed": 1,
         "luts_pct": 23.5, "brams_pct": 99.5, "device": "LFE5U-85F",
         "placements": [{"seed": 1, "fmax_mhz": 73.13}, {"seed": 2, "fmax_mhz": 58.5},
-                       {"seed": 3, "fmax_mhz": 66.6}]}))
+                       {"seed": 3, "fmax_mhz": 66.6},
+                       {"seed": 4, "fmax_mhz": None, "error": "did not finish in 1500 s"}]}))
     s = _synth_figures(p)
-    assert s["fmax_mhz_seeds"] == {"1": 73.13, "2": 58.5, "3": 66.6} and s["seed"] == 1
+    assert s["fmax_mhz_seeds"] == {"1": 73.13, "2": 58.5, "3": 66.6, "4": None}
+    assert s["seed"] == 1
     res = {"chip": {"cycles_per_pixel_mean": {"pcnn": 1}, "cycles_per_pixel_max": {"pcnn": 1},
                     "interval_cycles_per_pixel": 1, "steady_interval_cycles_per_pixel": 1,
                     "fps_at_fmax": 1, "fps_at_fmax_worst_frame": 1, "fmax_mhz": 1,
@@ -52,5 +54,5 @@ def test_resources_of_a_several_seed_synthesis(tmp_path):
            "golden": {"whole_chip_frames_per_s": 1, "literal_pcnn_frames_per_s": 1,
                       "sweep_model_frames_per_s": 1},
            "render": {"render_frames_per_s": 1}, "resources": s}
-    assert "Fmax 73.13 MHz (best of 3 nextpnr seeds, seed 1; the others 58.5-66.6 MHz)" in \
-        markdown(res)
+    assert ("Fmax 73.13 MHz (best of 4 nextpnr seeds, seed 1; the others 58.5-66.6 MHz, 1 did "
+            "not finish)") in markdown(res)
