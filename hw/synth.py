@@ -24,9 +24,10 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per frame into frames
 #: per second with it. Re-measure after changing a top (docs/chip.md 6 has the history).
 #: ``("top", 4)`` is the chip as it ships, routed at a 75 MHz target with nextpnr's router2, the
-#: best of five placement seeds (``pcnnpose synth --top top --freq 75 --seeds 1-5 --jobs 2
-#: --timeout 25``, session 12): seed 3 68.98, seed 2 63.74; seeds 1, 4 and 5 did not converge
-#: (router2's overuse rising after some 20-40 iterations). The 73.13 recorded before (session 10,
+#: best of five placement seeds (``pcnnpose synth --top top --freq 75 --seeds 2-5 --jobs 2
+#: --timeout 25``, session 12, after seed 1 alone): seed 3 68.98, seed 2 63.74; seeds 1, 4 and 5
+#: did not converge (router2's overuse rising after some 20-40 iterations; seed 1 stopped by
+#: hand after 26 min of routing, 4 and 5 by the timeout). The 73.13 recorded before (session 10,
 #: seed 1) was a netlist from before the tall test's default of 1000 mm, whose only difference is
 #: that test's per-row table: one seed's figure, not the design's.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
