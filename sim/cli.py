@@ -306,11 +306,11 @@ def cmd_synth(args):
         raise UsageError(f"unknown router {args.router!r}; choose from {', '.join(ROUTERS)}")
     if args.freq <= 0:
         raise UsageError(f"--freq must be > 0 MHz, not {args.freq:g}")
-    if args.timeout is not None and args.timeout <= 0:
+    if args.timeout <= 0:
         raise UsageError(f"--timeout must be > 0 minutes, not {args.timeout:g}")
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seeds=seeds,
                    jobs=args.jobs, router=args.router,
-                   timeout_s=None if args.timeout is None else 60 * args.timeout,
+                   timeout_s=60 * args.timeout,
                    dp=nominal_detect_params(params))
     if len(r["placements"]) > 1:
         figs = ", ".join(f"seed {q['seed']}: " + (f"{q['fmax_mhz']} MHz" if "error" not in q
@@ -710,9 +710,10 @@ def build_parser():
                    "another's (docs/chip.md 6)")
     p.add_argument("--jobs", type=int, default=1,
                    help="placements run at once with --seeds (default 1; each takes a core)")
-    p.add_argument("--timeout", type=float, default=None, metavar="MIN",
-                   help="stop a placement after this many minutes (router2 can diverge and "
-                   "route for ever); with --seeds the other seeds go on")
+    p.add_argument("--timeout", type=float, default=90, metavar="MIN",
+                   help="stop a placement after this many minutes (default 90: router2 can "
+                   "diverge and route for ever; the chip's placements that route take 10-13 "
+                   "min here); with --seeds the other seeds go on")
     p.add_argument("--router", default="router2",
                    help="nextpnr's router, router1 or router2 (default router2: it routes the "
                    "whole chip at 70 MHz "
