@@ -311,7 +311,14 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
     if jobs == 1 or len(seeds) == 1:
         placements = [one(s) for s in seeds]
     else:
+        import threading
         from concurrent.futures import ThreadPoolExecutor
+        if log:
+            lock, plain = threading.Lock(), log
+
+            def log(msg):       # one placement's line at a time (print is not atomic)
+                with lock:
+                    plain(msg)
         with ThreadPoolExecutor(max_workers=min(jobs, len(seeds))) as pool:
             placements = list(pool.map(one, seeds))
     best = best_placement(placements)
