@@ -207,12 +207,17 @@ def _yosys(d, top, log):
     return seconds, False
 
 
+def _pnr_dir(d, freq_mhz, router, seed):
+    """The folder of one placement inside the netlist folder ``d``."""
+    return d / f"pnr-{freq_mhz:g}mhz-{router}-seed{seed}"
+
+
 def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout=None):
     """nextpnr-ecp5 of the netlist in ``d`` at one placement seed, in a folder of its own under
     ``d`` (the netlist linked in: YoWASP's nextpnr cannot read a file through a symlink out of
     its folder). A finished run of the same netlist, target, seed and router is reused: its
     figures are in its ``result.json``. Returns that dict."""
-    p = d / f"pnr-{freq_mhz:g}mhz-{router}-seed{seed}"
+    p = _pnr_dir(d, freq_mhz, router, seed)
     result = p / "result.json"
     if result.exists():
         r = json.loads(result.read_text())
@@ -295,18 +300,18 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
     t_yosys, y_cached = _yosys(d, top, log)
 
     def one(s):
-        if len(seeds) == 1:
-            return _place_and_route(d, top, size, package, freq_mhz, s, router, log, timeout_s)
         t = time.time()
         try:
             return _place_and_route(d, top, size, package, freq_mhz, s, router, log, timeout_s)
         except ToolError as e:
+            if len(seeds) == 1:
+                raise
             reason = str(e).splitlines()[0]
             if log:
                 log(f"nextpnr-ecp5: seed {s}: {reason}")
             return {"seed": s, "fmax_mhz": None, "error": reason, "cached": False,
                     "nextpnr_seconds": round(time.time() - t, 1),
-                    "report_dir": str(d / f"pnr-{freq_mhz:g}mhz-{router}-seed{s}")}
+                    "report_dir": str(_pnr_dir(d, freq_mhz, router, s))}
 
     if jobs == 1 or len(seeds) == 1:
         placements = [one(s) for s in seeds]
