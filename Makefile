@@ -6,6 +6,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # Forwarded to `pcnnpose sim`, e.g. make sim ARGS="--frames 8 --images out/img"
 ARGS   ?=
+# Test workers (pytest-xdist): one per core by default; JOBS=0 runs the tests in one process
+JOBS   ?= auto
 
 .PHONY: all sim test test-fast verilog synth bitstream soak bench lint venv clean
 
@@ -23,11 +25,11 @@ sim: $(STAMP)
 	$(BIN)/pcnnpose sim $(ARGS)
 
 test: $(STAMP)
-	PYTHONWARNINGS=error $(BIN)/python -m pytest -q $(ARGS)
+	PYTHONWARNINGS=error $(BIN)/python -m pytest -q -n $(JOBS) --dist worksteal $(ARGS)
 
 # The quick loop: everything but the full-size co-simulations.
 test-fast: $(STAMP)
-	PYTHONWARNINGS=error $(BIN)/python -m pytest -q -m 'not slow' $(ARGS)
+	PYTHONWARNINGS=error $(BIN)/python -m pytest -q -n $(JOBS) --dist worksteal -m 'not slow' $(ARGS)
 
 verilog: $(STAMP)
 	$(BIN)/pcnnpose verilog --out build/verilog $(ARGS)

@@ -18,6 +18,7 @@ from .layouts import depth_in_layout
 from .toolchain import (
     BUILD,
     ToolError,
+    build_lock,
     config_hash,
     design_sources,
     for_icarus,
@@ -142,22 +143,26 @@ class IcarusSim:
         self.dir = BUILD / "icarus" / f"{top}-{key}"
         self.vvp = self.dir / "sim.vvp"
         self.build_seconds = 0.0
-        if not self.vvp.exists():
-            from .tops import verilog_of
-            t = time.time()
-            self.dir.mkdir(parents=True, exist_ok=True)
-            if log:
-                log(f"building Icarus model of '{top}' in {self.dir} (once per configuration)")
-            (self.dir / f"{top}.v").write_text(for_icarus(verilog_of(top, params, dp, tables)))
-            (self.dir / "tb.v").write_text(_TESTBENCH.format(
-                top=top, iw=depth_in_layout.size, ow=self.out_layout.size,
-                sw=self.sum_layout.size))
-            # compiled under another name, renamed when done (a stopped build leaves no model)
-            partial = self.dir / "sim.vvp.partial"
-            run_tool(["iverilog", "-g2012", "-o", str(partial), "tb.v", f"{top}.v"],
-                     cwd=self.dir, log=self.dir / "build.log", what="iverilog")
-            os.replace(partial, self.vvp)
-            self.build_seconds = time.time() - t
+        with build_lock(self.dir):
+            if not self.vvp.exists():
+                from .tops import verilog_of
+                t = time.time()
+                self.dir.mkdir(parents=True, exist_ok=True)
+                if log:
+                    log(f"building Icarus model of '{top}' in {self.dir} (once per "
+                        "configuration)")
+                v = for_icarus(verilog_of(top, params, dp, tables))
+                (self.dir / f"{top}.v").write_text(v)
+                (self.dir / "tb.v").write_text(_TESTBENCH.format(
+                    top=top, iw=depth_in_layout.size, ow=self.out_layout.size,
+                    sw=self.sum_layout.size))
+                # compiled under another name, renamed when done (a stopped build leaves no
+                # model)
+                partial = self.dir / "sim.vvp.partial"
+                run_tool(["iverilog", "-g2012", "-o", str(partial), "tb.v", f"{top}.v"],
+                         cwd=self.dir, log=self.dir / "build.log", what="iverilog")
+                os.replace(partial, self.vvp)
+                self.build_seconds = time.time() - t
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,
             seed=0, max_cycles=None, vcd_file=None, **_):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from golden.params import DEFAULT, PcnnParams
 
-from .toolchain import BUILD, ToolError, config_hash, run_tool
+from .toolchain import BUILD, ToolError, build_lock, config_hash, run_tool
 
 __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "MEASURED_FMAX_MHZ",
            "report_figures", "best_placement", "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS",
@@ -218,13 +218,18 @@ def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout
     its folder). A finished run of the same netlist, target, seed and router is reused: its
     figures are in its ``result.json``. Returns that dict."""
     p = _pnr_dir(d, freq_mhz, router, seed)
+    with build_lock(p):
+        return _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, log,
+                                       timeout)
+
+
+def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, log, timeout):
     result = p / "result.json"
     if result.exists():
         r = json.loads(result.read_text())
         if log:
             log(f"nextpnr-ecp5: seed {seed}: {r['fmax_mhz']} MHz (cached, {p})")
         return {**r, "cached": True}
-    p.mkdir(exist_ok=True)
     net = p / f"{top}.json"
     if net.exists():
         net.unlink()
@@ -293,11 +298,11 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
     verilog = _verilog(top, params, dp, tables)
     key = config_hash(top, device, verilog, _tool_versions())
     d = Path(out_dir) if out_dir is not None else BUILD / "synth" / f"{top}-{device}-{key}"
-    d.mkdir(parents=True, exist_ok=True)
-    if not (d / f"{top}.v").exists() or (d / f"{top}.v").read_text() != verilog:
-        (d / f"{top}.v").write_text(verilog)
-        (d / "yosys.done").unlink(missing_ok=True)
-    t_yosys, y_cached = _yosys(d, top, log)
+    with build_lock(d):       # another process making the same netlist: wait for it
+        if not (d / f"{top}.v").exists() or (d / f"{top}.v").read_text() != verilog:
+            (d / f"{top}.v").write_text(verilog)
+            (d / "yosys.done").unlink(missing_ok=True)
+        t_yosys, y_cached = _yosys(d, top, log)
 
     def one(s):
         t = time.time()

@@ -17,6 +17,7 @@ from .toolchain import (
     BUILD,
     VERILATOR_ARGS,
     ToolError,
+    build_lock,
     config_hash,
     design_sources,
     run_tool,
@@ -115,8 +116,9 @@ class VerilatorSim:
         self.dir = BUILD / "verilator" / f"{top}-{_sources_hash(params, dp, top, trace, tables)}"
         self.exe = self.dir / "obj" / "harness"
         self.build_seconds = 0.0
-        if not self.exe.exists():
-            self._build()
+        with build_lock(self.dir):
+            if not self.exe.exists():
+                self._build()
 
     def _build(self):
         from .tops import verilog_of

@@ -34,13 +34,14 @@ def _write_json(path, obj):
 def demo_clip():
     """The default clip of ``pcnnpose sim``: the demo preset's walk through a cluttered room,
     rendered into build/demo on first use."""
-    from hw.toolchain import BUILD
+    from hw.toolchain import BUILD, build_lock
     path = BUILD / "demo" / "clip_000.npz"
-    if not path.exists():
-        from .render_cmd import render
-        print(f"rendering the demo clips into {path.parent} (once)")
-        render(argparse.Namespace(out=str(path.parent), preset="demo", clips=None, frames=None,
-                                  mocap=None, seed=0))
+    with build_lock(path.parent):     # a second run at the same time waits for the first's
+        if not path.exists():
+            from .render_cmd import render
+            print(f"rendering the demo clips into {path.parent} (once)")
+            render(argparse.Namespace(out=str(path.parent), preset="demo", clips=None,
+                                      frames=None, mocap=None, seed=0))
     return path
 
 

@@ -66,7 +66,12 @@ def save_clip(path, data: dict, meta: dict) -> Path:
     arrays = {k: data[k] for k in ("depth", "amplitude", "parts", "person", "objects", "joints")}
     arrays["posture"] = np.asarray(data["posture"], dtype="<U12")
     arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
-    np.savez_compressed(path, **arrays)
+    # written under another name and renamed when complete: a render stopped mid-write leaves
+    # no truncated clip that a later run would take for a finished one
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    os.replace(partial, path)
     return path
 
 

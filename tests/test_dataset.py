@@ -165,3 +165,19 @@ def test_mocap_folder_default(monkeypatch, tmp_path):
     assert default_mocap_dir() == tmp_path
     monkeypatch.delenv("PCNNPOSE_MOCAP")
     assert default_mocap_dir().parts[-2:] == ("shared", "mocap")
+
+
+def test_a_clip_write_stopped_midway_leaves_no_clip(tmp_path, monkeypatch):
+    """``pcnnpose sim`` renders its demo clip on first use and then takes the file as finished:
+    a render stopped while writing must not leave a truncated clip under the final name."""
+    import sim.dataset as ds
+
+    def broken(f, **arrays):
+        f.write(b"PK\x03\x04 partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ds.np, "savez_compressed", broken)
+    path = tmp_path / "clip_000.npz"
+    with pytest.raises(KeyboardInterrupt):
+        write_clip(path, ClipSpec(motion="walk", frames=2, seed=1), None)
+    assert not path.exists()

@@ -14,6 +14,7 @@ from hw.toolchain import (
     BUILD,
     REPO,
     VERILATOR_ARGS,
+    build_lock,
     config_hash,
     for_icarus,
     have_icarus,
@@ -41,26 +42,27 @@ def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT, bench_
     if sim == "icarus":
         verilog = for_icarus(verilog)
     build_dir = BUILD / "cocotb" / f"{sim}-{top}-{config_hash(verilog)}"
-    build_dir.mkdir(parents=True, exist_ok=True)
-    src = build_dir / f"{top}.v"
-    if not src.exists() or src.read_text() != verilog:
-        src.write_text(verilog)
-    env = verilator_env() if sim == "verilator" else None
-    extra = {"PCNN_WIDTH": str(params.width), "PCNN_HEIGHT": str(params.height),
-             "DETECT_PARAMS": json.dumps(dp.to_dict()), **(bench_env or {})}
-    with using_env(env if env is not None else dict(os.environ)):
-        runner = get_runner(sim)
-        runner.build(sources=[src], hdl_toplevel=top, build_dir=build_dir,
-                     build_args=VERILATOR_ARGS if sim == "verilator" else [],
-                     timescale=("1ns", "1ps"), log_file=build_dir / "build.log")
-        xml = build_dir / f"{bench}-{(testcase or 'all').replace('/', '_')}.xml"
-        xml.unlink(missing_ok=True)
-        runner.test(test_module=bench, hdl_toplevel=top, build_dir=build_dir,
-                    test_dir=REPO / "tests", extra_env=extra, testcase=testcase,
-                    timescale=("1ns", "1ps"), results_xml=str(xml),
-                    log_file=build_dir / f"{bench}.log")
-    # The runner checks results only under pytest and passes when no test ran: check here.
-    tests, failed = get_results(xml)
+    # one build and run at a time in a folder (test workers running in parallel share it)
+    with build_lock(build_dir):
+        src = build_dir / f"{top}.v"
+        if not src.exists() or src.read_text() != verilog:
+            src.write_text(verilog)
+        env = verilator_env() if sim == "verilator" else None
+        extra = {"PCNN_WIDTH": str(params.width), "PCNN_HEIGHT": str(params.height),
+                 "DETECT_PARAMS": json.dumps(dp.to_dict()), **(bench_env or {})}
+        with using_env(env if env is not None else dict(os.environ)):
+            runner = get_runner(sim)
+            runner.build(sources=[src], hdl_toplevel=top, build_dir=build_dir,
+                         build_args=VERILATOR_ARGS if sim == "verilator" else [],
+                         timescale=("1ns", "1ps"), log_file=build_dir / "build.log")
+            xml = build_dir / f"{bench}-{(testcase or 'all').replace('/', '_')}.xml"
+            xml.unlink(missing_ok=True)
+            runner.test(test_module=bench, hdl_toplevel=top, build_dir=build_dir,
+                        test_dir=REPO / "tests", extra_env=extra, testcase=testcase,
+                        timescale=("1ns", "1ps"), results_xml=str(xml),
+                        log_file=build_dir / f"{bench}.log")
+        # The runner checks results only under pytest and passes when no test ran: check here.
+        tests, failed = get_results(xml)
     assert tests > 0, f"no cocotb test of {bench} ran (testcase filter {testcase!r})"
     assert failed == 0, f"{failed} of {tests} cocotb tests of {bench} failed; see {build_dir}"
 

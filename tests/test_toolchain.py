@@ -82,3 +82,43 @@ def test_a_tool_that_runs_too_long_is_stopped(tmp_path):
     with pytest.raises(ToolError, match=r"child did not finish in 0.5 s and was stopped"):
         run_tool(cmd, log=log, what="child", timeout=0.5)
     assert log.read_text() == "routing\n"           # the log so far is kept
+
+
+def test_build_lock_lets_one_builder_at_a_time_into_a_folder(tmp_path):
+    """Two parallel users of one cache folder (test workers, two ``pcnnpose sim`` runs): the
+    first builds, the second waits and then finds the build; without the lock both build (and
+    write into the same folder at once)."""
+    import threading
+    import time
+
+    from hw.toolchain import build_lock
+
+    d = tmp_path / "cache"
+    made = tmp_path / "cache" / "model"
+    builds = []
+    inside = []
+
+    errors = []
+
+    def user(name):
+        try:
+            with build_lock(d):
+                inside.append(name)
+                if len(inside) != 1:
+                    errors.append(f"{inside} in the folder at once")
+                if not made.exists():
+                    builds.append(name)
+                    time.sleep(0.3)      # a slow build: the other thread arrives meanwhile
+                    made.write_text(name)
+                inside.remove(name)
+        except Exception as e:          # reported by the main thread
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=user, args=(n,)) for n in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(builds) == 1 and made.read_text() == builds[0]
+    assert (d / ".lock").exists()
