@@ -55,7 +55,7 @@ class ClipSet(Sequence):
         p = self.paths[i]
         clip = load_clip(p)
         if clip.person is None:
-            raise ValueError(f"eval: {p} has no ground truth (person map); render it with "
+            raise ValueError(f"{p} has no ground truth (person map); render it with "
                              "pcnnpose render")
         return p, clip
 
@@ -73,17 +73,17 @@ def clip_paths(data: str | Path, split: str | None) -> ClipSet:
         if not paths:
             raise ValueError(f"no .npz clips in {data}")
     else:
-        raise ValueError(f"eval: {data} is neither a clip file nor a folder")
+        raise ValueError(f"{data} is neither a clip file nor a folder")
     out = []
     for p in paths:
         meta, fields = clip_header(p)
         if "person" not in fields:
-            raise ValueError(f"eval: {p} has no ground truth (person map); render it with "
+            raise ValueError(f"{p} has no ground truth (person map); render it with "
                              "pcnnpose render")
         if split is None or meta.get("split") == split:
             out.append(p)
     if not out:
-        raise ValueError(f"eval: no clips of split {split!r} in {data}")
+        raise ValueError(f"no clips of split {split!r} in {data}")
     return ClipSet(out)
 
 
@@ -162,7 +162,7 @@ def detection_eval(clips, params, dp, segs=None, progress=False, floor=True):
         it = tqdm(clips, desc="eval detection", unit="clip")
     for path, clip in it:
         if clip.depth.shape[1:] != (params.height, params.width):
-            raise ValueError(f"eval: {path} has frames {clip.depth.shape[2]}x"
+            raise ValueError(f"{path} has frames {clip.depth.shape[2]}x"
                              f"{clip.depth.shape[1]}, parameters say {params.width}x"
                              f"{params.height}")
         cdp = clip_detect_params(clip, dp, params)

@@ -200,6 +200,8 @@ def test_eval_bad_usage(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+    # the command's name once, as the prefix (not "pcnnpose train: eval: ...")
+    assert err.startswith(f"pcnnpose {argv[0]}: ") and err.count(": eval:") == 0
 
 
 @pytest.mark.parametrize("kind", ["fst", "vcd"])
