@@ -737,7 +737,13 @@ class PcnnEngine(wiring.Component):
         # writes a group only once the output pass has issued the read of the group three
         # ahead of it (`wok`, registered: the read address only grows and the write address
         # grows by at most one a cycle), so nothing is overwritten before it was read.
-        m.d.comb += [store.r_addr.eq(Mux(oact, oa, fa)), store.en.eq(oact | adv)]
+        # The store's read pipeline never stalls (its enable is 1): its words are used only by
+        # the sweeps, whose pipeline advances every cycle (SWEEP), and by the output pass, which
+        # reads every cycle and tracks what is in flight (`ov`). While the ingest runs (sweep 1)
+        # the window takes the new stimuli instead, and in TURN nothing reads it. The enable was
+        # `oact | adv`, three LUTs deep from the handshake and then one net to the store's 46
+        # block RAMs and 480 bank-output flip-flops: the chip's slowest path (docs/chip.md 6).
+        m.d.comb += [store.r_addr.eq(Mux(oact, oa, fa)), store.en.eq(1)]
         m.d.sync += wok.eq(~oact | (oa > ca + 3))
         hold = Signal()
         m.d.comb += hold.eq(oact & out_valid & ~wok)
