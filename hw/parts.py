@@ -301,10 +301,6 @@ class Parts(wiring.Component):
         nsum = Signal(SB)
         xmin, xmax = Signal(range(W), init=W - 1), Signal(range(W))
         ymin, ymax = Signal(range(H), init=H - 1), Signal(range(H))
-        # ymin * W, kept beside ymin (the raster index of its row's start) so that the scan's
-        # first address needs no multiplier: `ymin * W + xmin` through a DSP and its adder was
-        # the chip's slowest path once the PCNN store's enable had gone (docs/chip.md 6)
-        yrow = Signal(range(P), init=(H - 1) * W)
         with m.If(fire):
             m.d.sync += [bx.eq(Mux(bx == W - 1, 0, bx + 1)), bi.eq(bi + 1),
                          rowsum.eq(row_new)]
@@ -317,7 +313,7 @@ class Parts(wiring.Component):
                 with m.If(bx > xmax):
                     m.d.sync += xmax.eq(bx)
                 with m.If(by < ymin):
-                    m.d.sync += [ymin.eq(by), yrow.eq(bi - bx)]
+                    m.d.sync += ymin.eq(by)
                 with m.If(by > ymax):
                     m.d.sync += ymax.eq(by)
         # the beat's table entry waits LATENCY cycles for the entry above it
@@ -523,7 +519,7 @@ class Parts(wiring.Component):
                 k = Mux(count == 0, 0, quo >> 2)
                 m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
                              sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
-                             sa.eq(yrow + xmin), rv.eq(0), r2v.eq(0), qv.eq(0),
+                             sa.eq(ymin * W + xmin), rv.eq(0), r2v.eq(0), qv.eq(0),
                              state.eq(SCAN)]
             with m.Case(SCAN):
                 with m.If(start):
@@ -552,8 +548,7 @@ class Parts(wiring.Component):
                 with m.If(self.summary.ready):
                     m.d.sync += [sum_valid.eq(0), state.eq(BUILD), busy.eq(0), bx.eq(0),
                                  by.eq(0), bi.eq(0), count.eq(0), nsum.eq(0),
-                                 xmin.eq(W - 1), xmax.eq(0), ymin.eq(H - 1), ymax.eq(0),
-                                 yrow.eq((H - 1) * W)]
+                                 xmin.eq(W - 1), xmax.eq(0), ymin.eq(H - 1), ymax.eq(0)]
         return m
 
 
