@@ -24,14 +24,13 @@ __all__ = ["DEVICES", "ECP5", "synthesize", "SummaryShell", "MAX_PORT_BITS", "ME
 #: ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per frame into frames
 #: per second with it. Re-measure after changing a top (docs/chip.md 6 has the history).
 #: ``("top", 4)`` is the chip as it ships, routed at a 75 MHz target with nextpnr's router2, the
-#: best of five placement seeds (``pcnnpose synth --top top --freq 75 --seeds 2-5 --jobs 2
-#: --timeout 25``, session 12, after seed 1 alone): seed 3 68.98, seed 2 63.74; seeds 1, 4 and 5
-#: did not converge (router2's overuse rising after some 20-40 iterations; seed 1 stopped by
-#: hand after 26 min of routing, 4 and 5 by the timeout). The 73.13 recorded before (session 10,
-#: seed 1) was a netlist from before the tall test's default of 1000 mm, whose only difference is
-#: that test's per-row table: one seed's figure, not the design's.
+#: best of four placement seeds (``pcnnpose synth --top top --freq 75 --seeds 1-4 --jobs 2
+#: --timeout 20``, session 13, after the PCNN frame store's read enable was tied to 1): seed 2
+#: 74.18, seed 1 72.87, seed 3 72.11; seed 4 still routing at the timeout. Before that change
+#: (session 12, seeds 1-5): 68.98 at best, three of five seeds not routing. Every figure is one
+#: netlist's, re-measured whenever the Verilog changes (docs/chip.md 6).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 68.98}
+                     ("top", 2): 75.82, ("top", 4): 74.18}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
