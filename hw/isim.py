@@ -147,7 +147,6 @@ class IcarusSim:
             if not self.vvp.exists():
                 from .tops import verilog_of
                 t = time.time()
-                self.dir.mkdir(parents=True, exist_ok=True)
                 if log:
                     log(f"building Icarus model of '{top}' in {self.dir} (once per "
                         "configuration)")

@@ -22,6 +22,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+try:
+    import fcntl
+except ImportError:          # pragma: no cover (not POSIX: build_lock does not lock)
+    fcntl = None
+
 __all__ = ["ToolError", "REPO", "BUILD", "verilator_bin_dir", "verilator_env",
            "VERILATOR_ARGS", "have_icarus", "config_hash", "design_sources", "tool_path",
            "run_tool", "using_env", "for_icarus", "build_lock"]
@@ -46,9 +51,7 @@ def build_lock(folder):
     platform has no ``fcntl`` (not POSIX) it does not lock."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    try:
-        import fcntl
-    except ImportError:          # pragma: no cover (not POSIX)
+    if fcntl is None:            # pragma: no cover
         yield
         return
     with open(folder / ".lock", "a") as f:

@@ -95,10 +95,7 @@ def test_build_lock_lets_one_builder_at_a_time_into_a_folder(tmp_path):
 
     d = tmp_path / "cache"
     made = tmp_path / "cache" / "model"
-    builds = []
-    inside = []
-
-    errors = []
+    builds, inside, errors = [], [], []
 
     def user(name):
         try:
