@@ -284,7 +284,7 @@ def _seed_list(text):
 
 
 def cmd_synth(args):
-    from hw.synth import DEVICES, ROUTERS, synthesize
+    from hw.synth import DEVICES, ROUTERS, TMG_RIPUP, synthesize
     from hw.tops import TOPS
     if args.top not in TOPS:
         raise UsageError(f"unknown top {args.top!r}; choose from {', '.join(TOPS)}")
@@ -311,13 +311,15 @@ def cmd_synth(args):
         raise UsageError(f"--timeout must be > 0 minutes, not {args.timeout:g}")
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seeds=seeds,
                    jobs=args.jobs, router=args.router,
+                   tmg_ripup=TMG_RIPUP if args.tmg_ripup is None else args.tmg_ripup,
                    timeout_s=60 * args.timeout,
                    dp=nominal_detect_params(params))
     if len(r["placements"]) > 1:
         figs = ", ".join(f"seed {q['seed']}: " + (f"{q['fmax_mhz']} MHz" if "error" not in q
                                                   else "did not finish")
                          for q in r["placements"])
-        print(f"placements at a {args.freq:g} MHz target ({args.router}): {figs}; "
+        tmg = ", timing-driven rip-up" if r["tmg_ripup"] else ""
+        print(f"placements at a {args.freq:g} MHz target ({args.router}{tmg}): {figs}; "
               f"best: seed {r['seed']}")
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
           f"{r['brams']} BRAMs ({r['brams_pct']}%), {r['dsps']} DSPs, "
@@ -719,6 +721,9 @@ def build_parser():
                    help="nextpnr's router, router1 or router2 (default router2: it routes the "
                    "whole chip at 70 MHz "
                    "in 7 min, where router1, nextpnr's own default, did not converge in 40)")
+    p.add_argument("--tmg-ripup", action=argparse.BooleanOptionalAction, default=None,
+                   help="nextpnr's timing-driven rip-up while routing (default on: +0.2 to +1.4 "
+                   "MHz on the chip's placements, docs/chip.md 6)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")
     _geometry(p)
