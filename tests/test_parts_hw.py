@@ -61,6 +61,23 @@ def test_parts_top_verilator_many_frames_with_stalls():
     assert check(split_results(out, sums, P24), d, f, l, P24, DP, tables) > 500
 
 
+def test_parts_top_full_label_fifo_amaranth(monkeypatch):
+    """The label FIFO full: at 12x24 a frame's ROI never fills the 1024-entry FIFO, so here it
+    holds 3 labels and the chip's output stalls often. The scan must wait for room (a label
+    lost or a pixel started into a full FIFO is a mismatch or a hang) and count that wait as a
+    stall (the busy cycles equal golden's)."""
+    import hw.parts
+    monkeypatch.setattr(hw.parts, "FIFO_DEPTH", 3)
+    model = random_model(2, np.random.default_rng(6))
+    tables = model.tables(*nominal_focal(P24), P24)
+    frames = mover_frames(12, 24, 4, 5)
+    d, f, l = beats_of(frames)
+    out, sums, info = AmaranthSim("parts", P24, dp=DP, tables=tables).run(
+        d, f, l, len(frames), out_stall=0.7, seed=2, max_cycles=20000)
+    assert check(split_results(out, sums, P24), d, f, l, P24, DP, tables) > 100
+    assert int(np.sum(sums["p_stalls"])) > 50
+
+
 def test_parts_cycles_long_tail_amaranth():
     """An arm held out: the scan goes on well past the last ROI pixel, so the frame's end waits
     only for the ROI map's read pipeline (``READ_AHEAD``), not for the last pixel's results."""
