@@ -352,13 +352,7 @@ class Parts(wiring.Component):
         px, py = Signal(range(W)), Signal(range(H))
         j = Signal(range(self.steps))
         inflight = Signal(range(FIFO_DEPTH + 1))
-        # the pixels started whose labels have not been taken yet, i.e. the FIFO's level plus
-        # those in flight, kept in a register of its own: the FIFO's level is an adder of its
-        # inner level and output buffer, and level + inflight < depth was a slowest path of
-        # the chip (into the output's valid and the summary's, docs/chip.md 6)
-        occ = Signal(range(FIFO_DEPTH + 1))
-        taken = fifo.r_rdy & fifo.r_en
-        can_start = occ < FIFO_DEPTH
+        can_start = (fifo.level + inflight) < FIFO_DEPTH
         scan_done = sy > ymax
         seen = qv & qbit
         start = Signal()
@@ -368,10 +362,6 @@ class Parts(wiring.Component):
             m.d.sync += inflight.eq(inflight + 1)
         with m.Elif(~start & done_px):
             m.d.sync += inflight.eq(inflight - 1)
-        with m.If(start & ~taken):
-            m.d.sync += occ.eq(occ + 1)
-        with m.Elif(~start & taken):
-            m.d.sync += occ.eq(occ - 1)
 
         def advance(x, y, a):
             at_end = x == xmax
@@ -505,7 +495,7 @@ class Parts(wiring.Component):
         m.d.comb += stalled.eq(((state == BUILD) & ~self.i.valid)
                                | ((state == SCAN) & seen & ~can_start)
                                | ((state == SCAN) & scan_done & ~rv & ~r2v & ~qv
-                                  & (inflight == 0) & (occ != 0)))
+                                  & (inflight == 0) & (fifo.level != 0)))
         pipe_busy = Cat(*[st[0] for st in pipe]).any()
         with m.Switch(state):
             with m.Case(BUILD):
@@ -540,7 +530,8 @@ class Parts(wiring.Component):
                     m.d.sync += advance(qx, qy, qa)
                 with m.Elif(~seen):
                     shift()
-                    with m.If(scan_done & ~rv & ~r2v & ~qv & (occ == 0) & ~start):
+                    with m.If(scan_done & ~rv & ~r2v & ~qv & (inflight == 0)
+                              & (fifo.level == 0) & ~start):
                         m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
                         m.d.sync += [sum_data.bucket.eq(bucket),
                                      sum_data.roi_pixels.eq(count),

@@ -141,12 +141,8 @@ class Neuron(wiring.Component):
         sim = []
         for j in range(8):
             s_j = self.nb[j].s
-            # |S - S_j| <= tau as one signed difference tested against two constants (no
-            # compare-and-select of two differences before the test: the neuron's first stage
-            # was a slowest path of the chip, docs/chip.md 6)
-            diff = c.s - s_j
-            sim.append(self.present[j] & (c.s != 0) & (s_j != 0)
-                       & (diff <= p.tau) & (diff >= -p.tau))
+            diff = Mux(c.s > s_j, c.s - s_j, s_j - c.s)
+            sim.append(self.present[j] & (c.s != 0) & (s_j != 0) & (diff <= p.tau))
         m.d.comb += [ramp_rd.addr.eq(c.s), ramp_rd.en.eq(self.en)]
         ct, cl = [], []
         for j in (0, 1, 2, 4, 5, 6, 7):
