@@ -24,7 +24,8 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per frame into frames
 #: per second with it. Re-measure after changing a top (docs/chip.md 6 has the history).
 #: ``("top", 4)`` is the chip as it ships, routed with nextpnr's router2 and its timing-driven
-#: rip-up at an 80 MHz target (``pcnnpose synth --top top --freq 80 --seeds 2``, session 14):
+#: rip-up at an 80 MHz target (``pcnnpose synth --top top --freq 80 --seeds 2 --tmg-ripup``,
+#: session 14):
 #: seed 2 79.73 MHz (seed 1 still re-routing failing paths after 22 min). The same netlist at a
 #: 75 MHz target with the rip-up: 74.28 / 75.32 / 72.30 at seeds 1-3, without it (session 13):
 #: 72.87 / 74.18 / 72.11 (seed 4 not routing either way). Before the PCNN frame store's read
@@ -175,11 +176,14 @@ ECP5 = _Ecp5Target()
 #: (docs/chip.md 6).
 ROUTERS = ("router1", "router2")
 
-#: nextpnr's timing-driven rip-up (``--tmg-ripup``), on by default: on the chip's netlist with
-#: the same placements (router2, 75 MHz target) it routed seed 1 at 74.28 MHz instead of 72.87,
-#: seed 2 at 75.32 instead of 74.18, seed 3 at 72.30 instead of 72.11; seed 4 diverged either
-#: way (docs/chip.md 6). Placements with and without it are kept in folders of their own.
-TMG_RIPUP = True
+#: nextpnr's timing-driven rip-up (``--tmg-ripup``), off unless asked for: on the chip's netlist
+#: with the same placements (router2, 75 MHz target) it routed seed 1 at 74.28 MHz instead of
+#: 72.87, seed 2 at 75.32 instead of 74.18, seed 3 at 72.30 instead of 72.11, and seed 2 at an
+#: 80 MHz target at 79.73; but once every wire is legal it re-routes for as long as paths fail,
+#: so at a target out of reach (seed 1 at 80 MHz, seed 2 at 85) it ran until the timeout
+#: (docs/chip.md 6), and ``pcnnpose synth``'s default target is 100 MHz. Placements with and
+#: without it are kept in folders of their own.
+TMG_RIPUP = False
 
 
 def _tool_versions():

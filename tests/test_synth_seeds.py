@@ -67,11 +67,11 @@ def test_the_best_of_several_seeds_is_reported(tmp_path, tools, jobs):
     assert [p["seed"] for p in r["placements"]] == [1, 2, 3]
     assert [p["fmax_mhz"] for p in r["placements"]] == [61.0, 73.5, 66.6]
     assert r["seed"] == 2 and r["fmax_mhz"] == 73.5
-    assert r["report_dir"] == str(tmp_path / "pnr-75mhz-router2-tmgripup-seed2")
+    assert r["report_dir"] == str(tmp_path / "pnr-75mhz-router2-seed2")
     assert (r["luts"], r["ffs"], r["brams"], r["dsps"]) == (100, 50, 3, 1)
     # each placement keeps its own outputs; the netlist stays once, in the netlist folder
     for s in (1, 2, 3):
-        p = tmp_path / f"pnr-75mhz-router2-tmgripup-seed{s}"
+        p = tmp_path / f"pnr-75mhz-router2-seed{s}"
         assert (p / "report.json").exists() and not (p / "top.json").exists()
     assert (tmp_path / "top.json").exists()
 
@@ -124,7 +124,7 @@ def test_a_failed_seed_among_several_is_listed_and_the_others_go_on(tmp_path, mo
     bad = r["placements"][1]
     assert bad["seed"] == 2 and bad["fmax_mhz"] is None and "seed 2" in bad["error"]
     assert "error" not in r["placements"][0]
-    assert not (tmp_path / "pnr-75mhz-router2-tmgripup-seed2" / "result.json").exists()
+    assert not (tmp_path / "pnr-75mhz-router2-seed2" / "result.json").exists()
     failing.fail_seed = "all"
     with pytest.raises(ToolError, match="no placement finished: seed 4: .*; seed 5: "):
         _run(tmp_path, [4, 5])
@@ -137,16 +137,16 @@ def test_the_timeout_reaches_each_placement(tmp_path, tools):
         synth.synthesize("top", seeds=[1], out_dir=tmp_path, log=None, timeout_s=0)
 
 
-def test_timing_driven_ripup_is_the_default_and_kept_apart(tmp_path, tools):
-    """nextpnr gets ``--tmg-ripup`` unless asked not to, and a placement with it is not taken
+def test_timing_driven_ripup_when_asked_and_kept_apart(tmp_path, tools):
+    """nextpnr gets ``--tmg-ripup`` only when asked for, and a placement with it is not taken
     for one without (each has its own folder)."""
     r = _run(tmp_path, [2])
-    assert tools.ripup and r["tmg_ripup"]
+    assert not tools.ripup and not r["tmg_ripup"]
     tools.calls.clear()
     r = synth.synthesize("top", seeds=[2], freq_mhz=75, out_dir=tmp_path, log=None,
-                         tmg_ripup=False)
-    assert tools.calls == [("nextpnr", 2)] and not tools.ripup and not r["tmg_ripup"]
-    assert r["report_dir"] == str(tmp_path / "pnr-75mhz-router2-seed2")
+                         tmg_ripup=True)
+    assert tools.calls == [("nextpnr", 2)] and tools.ripup and r["tmg_ripup"]
+    assert r["report_dir"] == str(tmp_path / "pnr-75mhz-router2-tmgripup-seed2")
     tools.calls.clear()
     _run(tmp_path, [2])
-    assert tools.calls == []          # the rip-up placement is still there
+    assert tools.calls == []          # the plain placement is still there
