@@ -217,14 +217,14 @@ def _yosys(d, top, log):
     return seconds, False
 
 
-def _pnr_dir(d, freq_mhz, router, seed, tmg_ripup=TMG_RIPUP):
+def _pnr_dir(d, freq_mhz, router, seed, tmg_ripup):
     """The folder of one placement inside the netlist folder ``d``."""
     tmg = "-tmgripup" if tmg_ripup else ""
     return d / f"pnr-{freq_mhz:g}mhz-{router}{tmg}-seed{seed}"
 
 
-def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout=None,
-                     tmg_ripup=TMG_RIPUP):
+def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout,
+                     tmg_ripup):
     """nextpnr-ecp5 of the netlist in ``d`` at one placement seed, in a folder of its own under
     ``d`` (the netlist linked in: YoWASP's nextpnr cannot read a file through a symlink out of
     its folder). A finished run of the same netlist, target, seed, router and rip-up option is

@@ -63,9 +63,11 @@ def test_parts_top_verilator_many_frames_with_stalls():
 
 def test_parts_top_full_label_fifo_amaranth(monkeypatch):
     """The label FIFO full: at 12x24 a frame's ROI never fills the 1024-entry FIFO, so here it
-    holds 3 labels and the chip's output stalls often. The scan must wait for room (a label
-    lost or a pixel started into a full FIFO is a mismatch or a hang) and count that wait as a
-    stall (the busy cycles equal golden's)."""
+    holds 3 labels and the chip's output stalls often. The scan must wait for room: a pixel
+    started into a full FIFO loses its label and the frame never ends (a TimeoutError within
+    ``max_cycles``; a good run takes about 6900 cycles), and the wait must count as a stall
+    (``check`` compares the busy cycles with golden's). The totals are those of a 1024-entry
+    FIFO (the output's pace sets them), so only the bound and the comparison see the FIFO."""
     import hw.parts
     monkeypatch.setattr(hw.parts, "FIFO_DEPTH", 3)
     model = random_model(2, np.random.default_rng(6))
