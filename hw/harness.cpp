@@ -216,6 +216,10 @@ int main(int argc, char** argv) {
         bool sready = !(sum_stall > 0 && r_sum.next() < sum_stall);
         top->O_READY = oready;
         top->SUMMARY_READY = sready;
+        // The falling edge and the new inputs settle in one eval: every register of an
+        // Amaranth design is clocked on the rising edge, and each eval costs about the same
+        // however little changed (three evals a cycle ran at half the speed of these two).
+        top->clk = 0;
         top->eval();
         bool in_fire = present && top->I_READY;
         bool o_fire = oready && top->O_VALID;
@@ -237,9 +241,10 @@ int main(int argc, char** argv) {
 #if TRACING
         if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 1);
 #endif
+#if TRACING
+        // a waveform shows the falling edge at its own time step
         top->clk = 0;
         top->eval();
-#if TRACING
         if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 2);
 #endif
         if (in_fire) {
