@@ -184,34 +184,39 @@ def segments(t, s, params=DEFAULT):
     return np.where(fired, seg, params.no_segment).astype(np.int32)
 
 
-def _scan_clamp(lo, hi):
-    """Inclusive prefix composition of clamps ``v -> min(hi, max(lo, v))`` along the last axis
-    (each element applied after its left neighbour); returns the composed (lo, hi)."""
-    lo = np.minimum(lo, hi)
-    d = 1
-    n = lo.shape[-1]
-    while d < n:
-        plo, phi = lo[..., :-d], hi[..., :-d]
-        clo, chi = lo[..., d:], hi[..., d:]
-        nlo = np.clip(plo, clo, chi)
-        nhi = np.clip(phi, clo, chi)
-        lo = np.concatenate([lo[..., :d], nlo], axis=-1)
-        hi = np.concatenate([hi[..., :d], nhi], axis=-1)
-        d *= 2
-    return lo, hi
+def _row_left_to_right(lo, hi, b, linkable, t_old):
+    """The left-neighbour recurrence of one row, pixel by pixel as the hardware visits them.
+
+    Firing time: ``T[x] = min(hi[x], max(lo[x], T[x-1]))`` (``T[0] = hi[0]``: there is no left
+    neighbour; ``lo = hi`` where the left neighbour is not similar). Label: ``L[x] = min(b[x],
+    L[x-1])`` where ``linkable[x]`` (similar left neighbour, the pixel fired) and the left
+    neighbour's new ``T`` equals this pixel's old one, else ``b[x]``. Returns ``(T, L)`` as int64
+    arrays. (A plain loop: on rows of 176 pixels it is twice as fast as prefix scans.)
+    """
+    lo, hi, b = lo.tolist(), hi.tolist(), b.tolist()
+    linkable, t_old = linkable.tolist(), t_old.tolist()
+    t_new = hi[:]
+    l_new = b[:]
+    v, lab = hi[0], b[0]
+    for x in range(1, len(hi)):
+        left = v
+        v = left if left > lo[x] else lo[x]
+        if v > hi[x]:
+            v = hi[x]
+        t_new[x] = v
+        if linkable[x] and left == t_old[x] and lab < b[x]:
+            l_new[x] = lab
+        else:
+            lab = b[x]
+    return np.array(t_new, dtype=np.int64), np.array(l_new, dtype=np.int64)
 
 
-def _scan_segmin(b, g):
-    """Inclusive prefix composition of ``v -> min(b, v) if g else b`` along the last axis."""
-    d = 1
-    n = b.shape[-1]
-    while d < n:
-        nb = np.where(g[d:], np.minimum(b[d:], b[:-d]), b[d:])
-        ng = g[d:] & g[:-d]
-        b = np.concatenate([b[:d], nb])
-        g = np.concatenate([g[:d], ng])
-        d *= 2
-    return b
+def _neighbour(a, dy, dx, fill):
+    """``a`` shifted so that element (y, x) holds ``a[y + dy, x + dx]`` (``fill`` outside)."""
+    h, w = a.shape
+    p = np.full((h + 2, w + 2), fill, dtype=np.int64)
+    p[1:-1, 1:-1] = a
+    return p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
 
 
 def _forward_sweep(t, lab, t0, t1, sim, never):
@@ -219,41 +224,50 @@ def _forward_sweep(t, lab, t0, t1, sim, never):
 
     Pixel (y, x) sees the new values of the four neighbours already visited (row above, left)
     and the old values of the other four; the left neighbour is a sequential dependency along the
-    row, resolved with prefix scans of clamp functions (T) and segmented minima (labels).
+    row, resolved pixel by pixel (:func:`_row_left_to_right`). The
+    four old neighbours (right, the row below) are taken for every row at once before the rows
+    are visited: no row has changed yet where they are read.
     """
     h, w = t.shape
     big = np.iinfo(np.int64).max
     ch_t = ch_l = False
+    t_start = t.astype(np.int64)
+    fired_all = t_start < never
+    # Minimum over the similar old neighbours, and their label candidates (min is order-free).
+    a_old = np.full((h, w), never, dtype=np.int64)
+    b_old = np.full((h, w), big, dtype=np.int64)
+    for k in (4, 5, 6, 7):
+        dy, dx = _DIRS[k]
+        nt = _neighbour(t_start, dy, dx, never)
+        nl = _neighbour(lab, dy, dx, big)
+        m = sim[k]
+        a_old = np.where(m, np.minimum(a_old, nt), a_old)
+        link = m & fired_all & (nt == t_start)
+        b_old = np.where(link, np.minimum(b_old, nl), b_old)
     for y in range(h):
-        t_old = t[y].copy()
+        t_old = t_start[y]
         l_old = lab[y].copy()
-        # Minimum over similar neighbours other than the left one, and the label candidates.
-        a = np.full(w, never, dtype=np.int64)
-        b = l_old.astype(np.int64)
-        fired = t_old < never
-        for k, (dy, dx) in enumerate(_DIRS):
-            if k == 3:
-                continue
-            yy = y + dy
-            if yy < 0 or yy >= h:
-                continue
-            nt = np.full(w, never, dtype=np.int64)
-            nl = np.full(w, big, dtype=np.int64)
-            src = slice(max(0, dx), w + min(0, dx))
-            dst = slice(max(0, -dx), w - max(0, dx))
-            nt[dst] = t[yy, src]
-            nl[dst] = lab[yy, src]
-            m = sim[k, y]
-            a = np.where(m, np.minimum(a, nt), a)
-            link = m & fired & (nt == t_old)
-            b = np.where(link, np.minimum(b, nl), b)
+        a = a_old[y]
+        b = np.minimum(b_old[y], l_old)
+        fired = fired_all[y]
+        if y > 0:
+            # the row above, as this sweep left it
+            for k in (0, 1, 2):
+                dx = _DIRS[k][1]
+                nt = np.full(w, never, dtype=np.int64)
+                nl = np.full(w, big, dtype=np.int64)
+                src = slice(max(0, dx), w + min(0, dx))
+                dst = slice(max(0, -dx), w - max(0, dx))
+                nt[dst] = t[y - 1, src]
+                nl[dst] = lab[y - 1, src]
+                m = sim[k, y]
+                a = np.where(m, np.minimum(a, nt), a)
+                link = m & fired & (nt == t_old)
+                b = np.where(link, np.minimum(b, nl), b)
         hi = np.minimum(t0[y], np.maximum(t1[y], a))
         linked_w = sim[3, y]
         lo = np.where(linked_w, t1[y], hi)
-        _, new_t = _scan_clamp(lo.astype(np.int64), hi.astype(np.int64))
-        left_t = np.concatenate([[never], new_t[:-1]])
-        g = linked_w & fired & (left_t == t_old)
-        new_l = _scan_segmin(b, g)
+        new_t, new_l = _row_left_to_right(lo, hi, b, linked_w & fired, t_old)
         ch_t |= bool((new_t != t_old).any())
         ch_l |= bool((new_l != l_old).any())
         t[y] = new_t
