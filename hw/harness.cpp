@@ -28,16 +28,17 @@
 #include "Vtop.h"
 #include "verilated.h"
 
-// Verilator escapes the double underscore of Amaranth's flattened port names as ___05F.
-#define I_VALID i___05Fvalid
-#define I_READY i___05Fready
-#define I_PAYLOAD i___05Fpayload
-#define O_VALID o___05Fvalid
-#define O_READY o___05Fready
-#define O_PAYLOAD o___05Fpayload
-#define SUMMARY_VALID summary___05Fvalid
-#define SUMMARY_READY summary___05Fready
-#define SUMMARY_PAYLOAD summary___05Fpayload
+// The model is hw/vsim.py's input shell (module pcnnpose_sim): the top behind one register on
+// each input, so the inputs of a cycle are set one rising edge ahead (see the main loop).
+#define I_VALID in_valid
+#define I_READY in_ready
+#define I_PAYLOAD in_payload
+#define O_VALID out_valid
+#define O_READY out_ready
+#define O_PAYLOAD out_payload
+#define SUMMARY_VALID sum_valid
+#define SUMMARY_READY sum_ready
+#define SUMMARY_PAYLOAD sum_payload
 #if VM_TRACE_FST
 #include "verilated_fst_c.h"
 using Tracer = VerilatedFstC;
@@ -165,18 +166,10 @@ int main(int argc, char** argv) {
     const int SW = SUM_WORDS;
     uint32_t sw[SUM_WORDS > 0 ? SUM_WORDS : 1];
 
-    top->clk = 0;
-    top->rst = 1;
-    top->I_VALID = 0;
-    top->O_READY = 0;
-    top->SUMMARY_READY = 0;
-    top->eval();
-    for (int k = 0; k < 2; k++) {
-        top->clk = 1; top->eval();
-        top->clk = 0; top->eval();
-    }
-    top->rst = 0;
-
+    // A cycle's inputs go into the shell's registers on the rising edge before it, so they are
+    // decided one cycle ahead: plan() says what the top sees in cycle `cycle`, from the state
+    // after the previous cycle's handshakes. The order of decisions and random draws is that of
+    // a loop driving the ports directly: end of run, reset, idle stop, input gap, output stalls.
     size_t pos = 0;
     long got = 0;
     uint64_t cycle = 0;
@@ -185,73 +178,96 @@ int main(int argc, char** argv) {
     size_t next_reset = 0;
     uint64_t quiet = 0;     // cycles since an output moved
     std::string resets;
-    while (got < frames && cycle < max_cycles) {
+    int reset_left = 0;     // reset cycles still to come after the planned one
+    uint32_t payload = 0;   // held while no beat is offered
+    struct Plan { bool end, rst, valid, oready, sready; };
+    auto plan = [&]() -> Plan {
+        if (reset_left > 0) {
+            reset_left--;
+            return {false, true, false, false, false};
+        }
+        if (!(got < frames && cycle < max_cycles)) return {true, false, false, false, false};
         if (!present && next_reset < reset_at.size() && pos == reset_at[next_reset]) {
-            // a reset in the middle of the stream: what is in flight is lost
+            // a reset in the middle of the stream (2 cycles): what is in flight is lost
             char buf[64];
             std::snprintf(buf, sizeof buf, "%s[%zu, %ld]", resets.empty() ? "" : ", ",
                           outs.size(), got);
             resets += buf;
             next_reset++;
-            top->I_VALID = 0;
-            top->O_READY = 0;
-            top->SUMMARY_READY = 0;
-            top->rst = 1;
-            for (int k = 0; k < 2; k++) {
-                top->clk = 1; top->eval();
-                top->clk = 0; top->eval();
-                cycle++;
-            }
-            top->rst = 0;
-            continue;
+            reset_left = 1;
+            return {false, true, false, false, false};
         }
-        if (idle_stop && pos == beats.size() && quiet >= idle_stop) break;
-        // Drive this cycle's inputs (offer a beat, or a gap), then sample on the rising edge.
+        if (idle_stop && pos == beats.size() && quiet >= idle_stop)
+            return {true, false, false, false, false};
         if (!present && pos < beats.size() && !(in_gap > 0 && r_in.next() < in_gap)) {
             present = true;
+            payload = beats[pos];
         }
-        top->I_VALID = present ? 1 : 0;
-        if (present) top->I_PAYLOAD = beats[pos];
         bool oready = !(out_stall > 0 && r_out.next() < out_stall);
         bool sready = !(sum_stall > 0 && r_sum.next() < sum_stall);
-        top->O_READY = oready;
-        top->SUMMARY_READY = sready;
-        // The falling edge and the new inputs settle in one eval: every register of an
-        // Amaranth design is clocked on the rising edge, and each eval costs about the same
-        // however little changed (three evals a cycle ran at half the speed of these two).
+        return {false, false, present, oready, sready};
+    };
+    auto apply = [&](const Plan& q) {
+        top->rst_in = q.rst;
+        top->I_VALID = q.valid;
+        top->I_PAYLOAD = payload;
+        top->O_READY = q.oready;
+        top->SUMMARY_READY = q.sready;
+    };
+    auto edge = [&](uint64_t c) {   // the rising edge that ends cycle c (c = ~0: before cycle 0)
         top->clk = 0;
         top->eval();
-        bool in_fire = present && top->I_READY;
-        bool o_fire = oready && top->O_VALID;
-        bool s_fire = sready && top->SUMMARY_VALID;
-        if (o_fire) outs.push_back(as_u64(top->O_PAYLOAD));
-        if (s_fire) {
-            get_words(top->SUMMARY_PAYLOAD, sw, SW);
-            sums.insert(sums.end(), sw, sw + SW);
-            sum_at.push_back(cycle);
-            got++;
-            if (trace_frame >= 0 && got == trace_frame + 1) trace_to = cycle;
-        }
-        quiet = (o_fire || s_fire || in_fire) ? 0 : quiet + 1;
-        if (in_fire && trace_frame >= 0 && ((beats[pos] >> first_bit) & 1)) {
-            if (firsts++ == trace_frame) trace_from = cycle;
-        }
+#if TRACING
+        if (tfp && c + 1 != 0 && c >= trace_from && c <= trace_to) tfp->dump(2 * c);
+#endif
         top->clk = 1;
         top->eval();
 #if TRACING
-        if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 1);
+        if (tfp && c + 1 != 0 && c >= trace_from && c <= trace_to) tfp->dump(2 * c + 1);
 #endif
-#if TRACING
-        // a waveform shows the falling edge at its own time step
-        top->clk = 0;
-        top->eval();
-        if (tfp && cycle >= trace_from && cycle <= trace_to) tfp->dump(2 * cycle + 2);
-#endif
-        if (in_fire) {
-            pos++;
-            present = false;
+        (void)c;
+    };
+
+    // The reset at the start: two rising edges with the reset on (the shell's reset register
+    // starts at 1), the second of them loading cycle 0's inputs.
+    top->clk = 0;
+    top->rst_in = 1;
+    top->I_VALID = 0;
+    top->O_READY = 0;
+    top->SUMMARY_READY = 0;
+    edge(~0ull);
+    Plan q = plan();
+    apply(q);
+    edge(~0ull);
+    while (!q.end) {
+        // cycle `cycle`: the top's outputs have settled on this cycle's inputs
+        bool in_fire = false;
+        if (!q.rst) {
+            in_fire = present && top->I_READY;
+            bool o_fire = q.oready && top->O_VALID;
+            bool s_fire = q.sready && top->SUMMARY_VALID;
+            if (o_fire) outs.push_back(as_u64(top->O_PAYLOAD));
+            if (s_fire) {
+                get_words(top->SUMMARY_PAYLOAD, sw, SW);
+                sums.insert(sums.end(), sw, sw + SW);
+                sum_at.push_back(cycle);
+                got++;
+                if (trace_frame >= 0 && got == trace_frame + 1) trace_to = cycle;
+            }
+            quiet = (o_fire || s_fire || in_fire) ? 0 : quiet + 1;
+            if (in_fire && trace_frame >= 0 && ((beats[pos] >> first_bit) & 1)) {
+                if (firsts++ == trace_frame) trace_from = cycle;
+            }
+            if (in_fire) {
+                pos++;
+                present = false;
+            }
         }
-        cycle++;
+        uint64_t ending = cycle++;
+        q = plan();
+        if (q.end) break;
+        apply(q);
+        edge(ending);
     }
 #if TRACING
     if (tfp) tfp->close();
