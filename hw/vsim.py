@@ -1,5 +1,6 @@
 """Fast co-simulation: a top's Verilog under Verilator with a C++ harness (``harness.cpp``) that
-takes a whole clip per call. Builds are cached per configuration under ``build/verilator``."""
+takes a whole clip per call, the top inside a shell that registers its inputs
+(:func:`input_shell`). Builds are cached per configuration under ``build/verilator``."""
 
 import json
 import os
