@@ -146,12 +146,10 @@ def literal(s, params=DEFAULT):
 def _similar(s, params):
     """``sim[k]`` (H, W): the neighbour in direction ``_DIRS[k]`` exists, both valid, similar."""
     h, w = s.shape
-    sp = np.zeros((h + 2, w + 2), dtype=np.int32)
-    sp[1:-1, 1:-1] = s
     out = np.zeros((8, h, w), dtype=bool)
-    c = sp[1:-1, 1:-1]
+    c = np.asarray(s, dtype=np.int64)
     for k, (dy, dx) in enumerate(_DIRS):
-        nbv = sp[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        nbv = _neighbour(c, dy, dx, 0)
         out[k] = (c > 0) & (nbv > 0) & (np.abs(c - nbv) <= params.tau)
     return out
 
@@ -224,9 +222,9 @@ def _forward_sweep(t, lab, t0, t1, sim, never):
 
     Pixel (y, x) sees the new values of the four neighbours already visited (row above, left)
     and the old values of the other four; the left neighbour is a sequential dependency along the
-    row, resolved pixel by pixel (:func:`_row_left_to_right`). The
-    four old neighbours (right, the row below) are taken for every row at once before the rows
-    are visited: no row has changed yet where they are read.
+    row, resolved pixel by pixel (:func:`_row_left_to_right`). The four old neighbours (right,
+    the row below) are taken for every row at once before the rows are visited: no row has
+    changed yet where they are read.
     """
     h, w = t.shape
     big = np.iinfo(np.int64).max
