@@ -331,10 +331,11 @@ def sweep_cycles(params=DEFAULT, *, ingest=False):
 
 
 def frame_cycles(sweeps, params=DEFAULT):
-    """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps and one cycle
-    after each to decide. The output pass (one pixel a cycle) is not in it: it runs beside the
-    next frame's ingest (the frame store's read port is free while the ingest only writes)."""
-    return sweep_cycles(params, ingest=True) + 1 + (sweeps - 1) * (sweep_cycles(params) + 1)
+    """Busy cycles of the engine for one frame (stall cycles excluded): the sweeps and two cycles
+    after each, one for the last group's change flags to settle and one to decide. The output
+    pass (one pixel a cycle) is not in it: it runs beside the next frame's ingest (the frame
+    store's read port is free while the ingest only writes)."""
+    return sweep_cycles(params, ingest=True) + 2 + (sweeps - 1) * (sweep_cycles(params) + 2)
 
 
 @dataclass

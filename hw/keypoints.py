@@ -20,11 +20,11 @@ __all__ = ["KeyPointSums"]
 class KeyPointSums(wiring.Component):
     """Pass-through of the body-part result stream that accumulates the key-point sums.
 
-    Stage 1 registers the products (8 x 8 bits) and the part as one-hot; stage 2 adds them to
-    the part's accumulators, each of the 60 with its own adder (an indexed read-modify-write
-    made 15:1 multiplexers in front of four shared adders, which did not route on the 85F).
-    At a frame's ``last`` pixel the sums go to ``summary``; the next frame's pixels wait
-    until it has been taken.
+    Stage 0 registers the beat; stage 1 the products (8 x 8 bits) and the part as one-hot;
+    stage 2 adds them to the part's accumulators, each of the 60 with its own adder (an indexed
+    read-modify-write made 15:1 multiplexers in front of four shared adders, which did not
+    route on the 85F). Two cycles after a frame's ``last`` pixel the sums go to ``summary``;
+    the next frame's pixels wait until it has been taken.
 
     Members
     -------
@@ -59,15 +59,22 @@ class KeyPointSums(wiring.Component):
         with m.If(fire):
             m.d.sync += [u.eq(Mux(cu == p.width - 1, 0, cu + 1)),
                          v.eq(Mux(cu == p.width - 1, cv + 1, cv))]
+        # stage 0: the beat registered, so the multipliers start from flip-flops (the merge's
+        # label multiplexer in front of them was the chip's slowest path, docs/chip.md 6)
+        s0_fire, s0_last = Signal(), Signal()
+        s0_w, s0_u, s0_v, s0_s = Signal(8), Signal.like(u), Signal.like(v), Signal(8)
+        s0_part = Signal.like(px.part)
+        m.d.sync += [s0_fire.eq(fire), s0_last.eq(fire & px.last), s0_w.eq(px.weight),
+                     s0_u.eq(cu), s0_v.eq(cv), s0_s.eq(px.s), s0_part.eq(px.part)]
         # stage 1: products and the part decoded to one hot
         s1_last = Signal()
         s1_hit = Signal(N_PARTS)
         s1_w, s1_wu, s1_wv, s1_ws = Signal(8), Signal(16), Signal(16), Signal(16)
-        m.d.sync += [s1_last.eq(fire & px.last), s1_w.eq(px.weight),
-                     s1_wu.eq(px.weight * cu), s1_wv.eq(px.weight * cv),
-                     s1_ws.eq(px.weight * px.s)]
+        m.d.sync += [s1_last.eq(s0_last), s1_w.eq(s0_w),
+                     s1_wu.eq(s0_w * s0_u), s1_wv.eq(s0_w * s0_v),
+                     s1_ws.eq(s0_w * s0_s)]
         for j in range(N_PARTS):
-            m.d.sync += s1_hit[j].eq(fire & (px.part == j + 1))
+            m.d.sync += s1_hit[j].eq(s0_fire & (s0_part == j + 1))
         # stage 2: each accumulator adds its own term (no read multiplexer: back-to-back
         # pixels of one part need no forwarding); at the frame's last pixel the sums, with
         # that pixel, go to the summary and the accumulators restart from zero

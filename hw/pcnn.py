@@ -692,7 +692,7 @@ class PcnnEngine(wiring.Component):
             m.d.comb += [new[k].s.eq(cw[k].s), new[k].t.eq(t_new[k]), new[k].lab.eq(l_new[k])]
         out_valid = valid
         # The change flags compare the registered results with the registered old words one
-        # cycle later, off the feedback path; the TURN state adds the last group's comparison.
+        # cycle later, off the feedback path; SETTLE waits for the last group's comparison.
         prev_old = Signal(group)
         fresh = Signal()
         with m.If(adv & out_valid):
@@ -807,14 +807,21 @@ class PcnnEngine(wiring.Component):
                     with m.If(fetch_on):
                         m.d.sync += fa.eq(step_addr(fa))
                     with m.If(at_last):
-                        m.next = "TURN"
+                        m.next = "SETTLE"
             with m.State("SWEEP"):
                 m.d.comb += [adv.eq(1), in_frame.eq(1)]
                 m.d.sync += step.eq(step + 1)
                 with m.If(fetch_on):
                     m.d.sync += fa.eq(step_addr(fa))
                 with m.If(at_last):
-                    m.next = "TURN"
+                    m.next = "SETTLE"
+            with m.State("SETTLE"):
+                # The sweep's last group was written in the cycle before: its change flags
+                # (`pend_t`, `pend_l`) reach `ch_t`/`ch_l` now, so TURN decides from registers
+                # only. Deciding from `pend_t` made the five-LUT compare tree -> `done` -> the
+                # clock enables of the ingest's counters the chip's slowest path (docs/chip.md 6).
+                m.d.comb += in_frame.eq(1)
+                m.next = "TURN"
             with m.State("TURN"):
                 m.d.comb += in_frame.eq(1)
                 with m.If(oact):
@@ -822,8 +829,7 @@ class PcnnEngine(wiring.Component):
                     # output pass) needs the store's read port
                     m.d.comb += stalled.eq(1)
                 with m.Else():
-                    any_t = ch_t | pend_t
-                    done = labels_valid & ~any_t & ~(ch_l | pend_l)
+                    done = labels_valid & ~ch_t & ~ch_l
                     m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
                     with m.If(done | (sweeps + 1 == p.max_sweeps)):
                         # the frame is done: its output pass starts, and beside it the next
@@ -845,7 +851,7 @@ class PcnnEngine(wiring.Component):
                         start_sweep(1)
                         m.next = "INGEST"
                     with m.Else():
-                        m.d.sync += labels_valid.eq(~any_t)
+                        m.d.sync += labels_valid.eq(~ch_t)
                         start_sweep(~fwd)
                         m.next = "SWEEP"
 

@@ -183,8 +183,8 @@ def test_frame_cycles():
     p = SMALL
     lag = p.width // 2 + 11
     assert pcnn.pipeline_lag(p) == lag
-    ingest = p.pixels + lag + 2
-    sweep = p.pixels // 2 + lag + 1
+    ingest = p.pixels + lag + 1 + 2     # the one-group queue, then settle and decide
+    sweep = p.pixels // 2 + lag + 2
     assert pcnn.frame_cycles(3, p) == ingest + 2 * sweep
 
 
