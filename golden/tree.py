@@ -243,10 +243,11 @@ def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT, bucket=N
 #: scan done.
 FRAME_CYCLES = 15
 #: A frame with a ROI: the cycles the frame's end waits beyond the ROI pixels' steps for the
-#: last pixel's results (geometry ROM, corners, table reads, box sum, compare, leaf ROM, into
-#: the output FIFO) and for the ROI map's read pipeline to fill once; the scan of the bounding
-#: box's pixels after the last ROI pixel overlaps them.
-PIPE_CYCLES = 14
+#: last pixel's results (geometry ROM, corners, table reads, box sum, the quantisers'
+#: differences, their compares, leaf ROM, into the output FIFO) and for the ROI map's read
+#: pipeline to fill once; the scan of the bounding box's pixels after the last ROI pixel
+#: overlaps them. (14 before session 16 split the differences from their compares.)
+PIPE_CYCLES = 15
 #: The ROI map's read pipeline: a pixel's bit is decided three cycles after its read is issued
 #: (filled at the scan's start, emptied at its end, refilled during each ROI pixel's last three
 #: steps, so it costs no cycles per ROI pixel).

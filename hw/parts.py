@@ -450,27 +450,39 @@ class Parts(wiring.Component):
             m.d.sync += nx.eq(s7["n"][:8])
         m.d.sync += [s8["v"].eq(s7["v"]), s8["box"].eq(s7["box"]), s8["n"].eq(s7["n"]),
                      s8["prod"].eq(nx * s7["area"])]
-        lay8 = Signal(range(L))
-        m.d.comb += lay8.eq((s8["box"] - 1) >> 1)
-        second = ~s8["box"][0]           # boxes 2, 4, ..: a layer's second bin
-        is_sil = kinds.bit_select(lay8, 1)
-        bit = Signal()
-        m.d.comb += bit.eq(s8["n"] < s8["prod"] - Mux(second, ta[1], ta[0]))
+        # S8 -> S9: the differences the quantisers compare, each a carry chain of its own
+        # (a difference and then its compare in one cycle was the chip's slowest path,
+        # docs/chip.md 6): `n x A - t` of the box's silhouette threshold, and the layer's
+        # depth difference `n1 - n` (n1: the first bin's sum, kept at S8)
+        second8 = ~s8["box"][0]          # boxes 2, 4, ..: a layer's second bin
         n1 = Signal(signed(SB + 2))
+        with m.If(s8["v"] & (s8["box"] != 0) & ~second8):
+            m.d.sync += n1.eq(s8["n"])
+        s9 = dict(v=Signal(), box=Signal(range(NB)), n=Signal(signed(SB + 2)),
+                  pt=Signal(signed(wide.width + 2)), dd=Signal(signed(SB + 3)),
+                  ta=Signal(thr_l))
+        m.d.sync += [s9["v"].eq(s8["v"]), s9["box"].eq(s8["box"]), s9["n"].eq(s8["n"]),
+                     s9["pt"].eq(s8["prod"] - Mux(second8, ta[1], ta[0])),
+                     s9["dd"].eq(n1 - s8["n"]), s9["ta"].eq(ta)]
+        lay9 = Signal(range(L))
+        m.d.comb += lay9.eq((s9["box"] - 1) >> 1)
+        second = ~s9["box"][0]
+        is_sil = kinds.bit_select(lay9, 1)
+        bit = Signal()
+        m.d.comb += bit.eq(s9["n"] < s9["pt"])
         bit1 = Signal()
-        dd = Signal(signed(SB + 3))
-        m.d.comb += dd.eq(n1 - s8["n"])
-        level = (dd > ta[0]).as_unsigned() + (dd > ta[1]) + (dd > ta[2])
+        dd, t9 = s9["dd"], s9["ta"]
+        level = (dd > t9[0]).as_unsigned() + (dd > t9[1]) + (dd > t9[2])
         h = Mux(is_sil, Cat(bit, bit1), level[:2])
         addr = Signal(2 * L)
         leaf_v = Signal()
         m.d.sync += leaf_v.eq(0)
-        with m.If(s8["v"] & (s8["box"] != 0)):
+        with m.If(s9["v"] & (s9["box"] != 0)):
             with m.If(~second):
-                m.d.sync += [n1.eq(s8["n"]), bit1.eq(bit)]
+                m.d.sync += bit1.eq(bit)
             with m.Else():
                 m.d.sync += addr.eq(Cat(h, addr[:-2]) if L > 1 else h)
-                with m.If(s8["box"] == NB - 1):
+                with m.If(s9["box"] == NB - 1):
                     m.d.sync += leaf_v.eq(1)
         m.d.comb += [l_rd.addr.eq(addr)]
         leaf_v2 = Signal()

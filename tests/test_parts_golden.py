@@ -202,6 +202,6 @@ def test_parts_cycles_counts_the_schedule():
                    Model.load().tables(*nominal_focal()))
     assert res.bucket is None and parts_cycles(res, 6) == DEFAULT.pixels + 15
     r = dataclasses.replace(res, roi_pixels=10, bbox_pixels=40, tail_pixels=3)
-    assert parts_cycles(r, 6) == DEFAULT.pixels + 15 + 40 + 10 * 13 + 11
+    assert parts_cycles(r, 6) == DEFAULT.pixels + 15 + 40 + 10 * 13 + 12
     assert parts_cycles(dataclasses.replace(r, tail_pixels=30), 6) == (
         DEFAULT.pixels + 15 + 40 + 10 * 13 + 3)

@@ -85,7 +85,7 @@ def test_parts_cycles_long_tail_amaranth():
     only for the ROI map's read pipeline (``READ_AHEAD``), not for the last pixel's results."""
     model = random_model(2, np.random.default_rng(3))
     tables = model.tables(*nominal_focal(P24), P24)
-    frames = mover_frames(12, 24, 3, 3, arm=17)
+    frames = mover_frames(12, 24, 3, 3, arm=19)
     d, f, l = beats_of(frames)
     out, sums, _ = AmaranthSim("parts", P24, dp=DP, tables=tables).run(d, f, l, len(frames))
     check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
