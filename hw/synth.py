@@ -24,15 +24,15 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per frame into frames
 #: per second with it. Re-measure after changing a top (docs/chip.md 6 has the history).
 #: ``("top", 4)`` is the chip as it ships, routed with nextpnr's router2 and its timing-driven
-#: rip-up at an 83 MHz target (``pcnnpose synth --top top --freq 83 --seeds 2 --tmg-ripup``,
-#: session 15): seed 2 81.75 MHz (11.6 min of nextpnr). At an 80 MHz target (session 14) seed 2
-#: gave 79.73 (seed 1 still re-routing failing paths after 22 min). The same netlist at a
-#: 75 MHz target with the rip-up: 74.28 / 75.32 / 72.30 at seeds 1-3, without it (session 13):
-#: 72.87 / 74.18 / 72.11 (seed 4 not routing either way). Before the PCNN frame store's read
-#: enable was tied to 1 (session 12): 68.98 at best. Every figure is one netlist's, re-measured
-#: whenever the Verilog changes (docs/chip.md 6).
+#: rip-up at an 86 MHz target (``pcnnpose synth --top top --freq 86 --seeds 2 --tmg-ripup``,
+#: session 16): seed 2 86.59 MHz, after three cuts of slowest paths (the PCNN's sweep decision
+#: from registered change flags, the key-point sums' multipliers fed from registers, the part
+#: stage's quantiser differences registered before their compares). Seed 1 at 86 MHz: FILLED.
+#: With the first two cuts only: 83.86 (seed 2, 85 MHz target; seed 1 75.16); with none
+#: (sessions 13-15): 81.75 (seed 2, 83 MHz target). Every figure is one netlist's and one
+#: placement's, re-measured whenever the Verilog changes (docs/chip.md 6 has the history).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 81.75}
+                     ("top", 2): 75.82, ("top", 4): 86.59}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))

@@ -723,8 +723,9 @@ def build_parser():
                    "in 7 min, where router1, nextpnr's own default, did not converge in 40)")
     p.add_argument("--tmg-ripup", action=argparse.BooleanOptionalAction, default=None,
                    help="nextpnr's timing-driven rip-up while routing (default off): +0.2 to "
-                   "+1.4 MHz on the chip's placements, 79.73 at an 80 MHz target and 81.75 "
-                   "at 83, but at a target out of reach it may route until --timeout "
+                   "+1.4 MHz on the chip's placements at the same target, and it routes further "
+                   "at a higher one (86.59 MHz at an 86 MHz target), but at a target out of "
+                   "reach it may route until --timeout "
                    "(docs/chip.md 6)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")
