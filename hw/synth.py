@@ -27,8 +27,8 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: rip-up at an 86 MHz target (``pcnnpose synth --top top --freq 86 --seeds 2 --tmg-ripup``,
 #: session 16): seed 2 86.59 MHz, after three cuts of slowest paths (the PCNN's sweep decision
 #: from registered change flags, the key-point sums' multipliers fed from registers, the part
-#: stage's quantiser differences registered before their compares). Seed 1 at 86 MHz and seed 3
-#: at 87 were stopped by ``--timeout`` (25 and 22 min), seed 2 at 89 too (22 min).
+#: stage's quantiser differences registered before their compares). Seed 4 at 87 MHz: 80.56;
+#: seed 1 at 86 and seed 3 at 87 were stopped by ``--timeout`` (25, 22 min), seed 2 at 89 too.
 #: With the first two cuts only: 83.86 (seed 2, 85 MHz target; seed 1 75.16); with none
 #: (sessions 13-15): 81.75 (seed 2, 83 MHz target). Every figure is one netlist's and one
 #: placement's, re-measured whenever the Verilog changes (docs/chip.md 6 has the history).
