@@ -32,6 +32,12 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: 16's netlist (three cuts of slowest paths) routed at 86.59 (seed 2, 86 MHz target; seed 4
 #: 80.56); with two of the cuts 83.86; with none (sessions 13-15) 81.75. Every figure is one
 #: netlist's and one placement's, re-measured whenever the Verilog changes (docs/chip.md 6).
+#: Session 18 changed only the ROM contents (the part tree trained on more scenes): netlist
+#: ``top-LFE5U-85F-086fe2a20296a409``. None of its placements at 84 MHz finished: seed 2
+#: diverged (overuse 1144 at iteration 100), and seeds 1 and 3 were stopped at 19 min, all wires
+#: legal but 38-44 paths failing. So 83.15 is the previous netlist's figure, with the same logic
+#: and other ROM contents; it stays here until this netlist has been placed at a target it
+#: reaches.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 83.15}
 

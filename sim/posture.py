@@ -26,7 +26,7 @@ from .body import J
 __all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelError",
            "train_posture", "default_posture_path", "POSTURE_DEPTH", "POSTURE_MIN_LEAF",
            "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge", "EDGE_PX", "upper_height",
-           "postures", "NO_PERSON"]
+           "UPPER_BODY", "postures", "NO_PERSON"]
 
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
@@ -78,11 +78,16 @@ def _rate(x, n, fps):
                                else np.maximum(idx - lo, 1) / fps)
 
 
+#: The key points whose median height is the fall alarm's upper body (:func:`upper_height`).
+UPPER_BODY = ("head", "neck", "torso", "l_shoulder", "r_shoulder")
+
+
 def upper_height(world, conf):
-    """(T,) the upper body's height: median Z of the head, neck and torso key points (filled,
-    causal 3-frame median)."""
+    """(T,) the upper body's height: median Z of the head, neck, torso and shoulder key points
+    (filled, causal 3-frame median). Five, not three: two wrongly labelled parts cannot pull it
+    down (docs/keypoints.md 4)."""
     w = _causal_median(_filled(world, conf), _MEDIAN_FRAMES)
-    return np.median(w[:, [J["head"], J["neck"], J["torso"]], 2], axis=1)
+    return np.median(w[:, [J[name] for name in UPPER_BODY], 2], axis=1)
 
 
 def features(world, conf, fps):

@@ -15,6 +15,7 @@ from sim.pose_eval import _ap, joints_eval
 from sim.posture import (
     FEATURES,
     POSTURES,
+    UPPER_BODY,
     FallAlarm,
     PostureModel,
     PostureModelError,
@@ -102,16 +103,18 @@ def test_average_precision_ranks_by_confidence():
 # --- fall alarm on synthetic key-point tracks --------------------------------------------
 
 def _track(upper, fps=30.0, x=0.0):
-    """World key points whose head, neck and torso are at height ``upper`` (T,), legs below."""
+    """World key points whose head, neck, torso and shoulders are at height ``upper`` (T,),
+    arms and legs below."""
     upper = np.asarray(upper, dtype=np.float64)
     T = len(upper)
     w = np.zeros((T, N_PARTS, 3))
     w[:, :, 0] = x
     w[:, :, 1] = 3.0
-    for name in ("head", "neck", "torso"):
+    top = [J[name] for name in UPPER_BODY]
+    for name in UPPER_BODY:
         w[:, J[name], 2] = upper + 0.1 * (name == "head")
     for j in range(N_PARTS):
-        if j not in (J["head"], J["neck"], J["torso"]):
+        if j not in top:
             w[:, j, 2] = 0.5 * upper
     return w, np.full((T, N_PARTS), 2000.0)
 
@@ -166,6 +169,22 @@ def test_fall_alarm_cancels_a_drop_that_stops_above_the_floor():
 def test_fall_alarm_stays_quiet(what, upper):
     w, c = _track(upper)
     assert FallAlarm().run(w, c, 30.0) == [], what
+
+
+def test_fall_alarm_is_not_pulled_down_by_two_wrong_key_points():
+    """A slow lie-down whose head and torso key points (wrong labels) jump to the floor in a
+    few frames, as the tree's did on a test clip (docs/keypoints.md 4): the median of the
+    five upper-body key points stays with the body; the median of head, neck and torso alone
+    would see a fast drop to the floor."""
+    upper = _ramp(1.3, 0.75, 2.0, after=60)
+    w, c = _track(upper)
+    k0 = 30 + 40
+    for name in ("head", "torso"):
+        w[k0:, J[name], 2] = np.minimum(w[k0:, J[name], 2], np.linspace(upper[k0], 0.2, 8)
+                                        .tolist() + [0.2] * (len(w) - k0 - 8))
+    assert FallAlarm().run(w, c, 30.0) == []
+    three = np.median(w[:, [J["head"], J["neck"], J["torso"]], 2], axis=1)
+    assert three[k0 - 1] - three[k0 + 8] > FallAlarm.drop_m and three[-1] < FallAlarm.lying_m
 
 
 def test_fall_alarm_ignores_a_person_cut_by_the_image_edge():
