@@ -33,13 +33,12 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: 80.56); with two of the cuts 83.86; with none (sessions 13-15) 81.75. Every figure is one
 #: netlist's and one placement's, re-measured whenever the Verilog changes (docs/chip.md 6).
 #: Session 18 changed only the ROM contents (the part tree trained on more scenes): netlist
-#: ``top-LFE5U-85F-086fe2a20296a409``. None of its placements at 84 MHz finished: seed 2
-#: diverged (overuse 1144 at iteration 100), and seeds 1 and 3 were stopped at 19 min, all wires
-#: legal but 38-44 paths failing. So 83.15 is the previous netlist's figure, with the same logic
-#: and other ROM contents; it stays here until this netlist has been placed at a target it
-#: reaches.
+#: ``top-LFE5U-85F-086fe2a20296a409``, the one that ships, **80.95 MHz** (seed 3 at an 81 MHz
+#: target: ``pcnnpose synth --top top --freq 81 --seeds 3 --tmg-ripup``). At 84 MHz seed 2
+#: diverged and seeds 1 and 3 were stopped at 19 min (every wire legal, 38-44 paths failing).
+#: The 83.15 above was the previous netlist's (the same logic, other ROM contents).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 83.15}
+                     ("top", 2): 75.82, ("top", 4): 80.95}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
