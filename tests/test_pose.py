@@ -179,9 +179,10 @@ def test_fall_alarm_is_not_pulled_down_by_two_wrong_key_points():
     upper = _ramp(1.3, 0.75, 2.0, after=60)
     w, c = _track(upper)
     k0 = 30 + 40
+    wrong = np.full(len(w) - k0, 0.2)
+    wrong[:8] = np.linspace(upper[k0], 0.2, 8)       # to the floor in 8 frames
     for name in ("head", "torso"):
-        w[k0:, J[name], 2] = np.minimum(w[k0:, J[name], 2], np.linspace(upper[k0], 0.2, 8)
-                                        .tolist() + [0.2] * (len(w) - k0 - 8))
+        w[k0:, J[name], 2] = np.minimum(w[k0:, J[name], 2], wrong)
     assert FallAlarm().run(w, c, 30.0) == []
     three = np.median(w[:, [J["head"], J["neck"], J["torso"]], 2], axis=1)
     assert three[k0 - 1] - three[k0 + 8] > FallAlarm.drop_m and three[-1] < FallAlarm.lying_m
