@@ -1,11 +1,19 @@
 """Structured test frames: the edge cases every stage is crossed with."""
 
 import numpy as np
+import pytest
 
 from golden.params import DEFAULT
+from sim.dataset import default_mocap_dir
 
-__all__ = ["depth_of_stimulus", "spiral_path", "spiral_frame", "edge_frames", "random_frames",
-           "mover_frames", "framed_beats", "bad_framing_beats"]
+__all__ = ["needs_mocap", "depth_of_stimulus", "spiral_path", "spiral_frame", "edge_frames",
+           "random_frames", "mover_frames", "framed_beats", "bad_framing_beats"]
+
+#: Tests that render the paper preset or read BVH clips need the CMU mocap folder
+#: (``../shared/mocap`` beside the clone, or ``$PCNNPOSE_MOCAP``); elsewhere they skip, saying why.
+needs_mocap = pytest.mark.skipif(
+    not default_mocap_dir().is_dir(),
+    reason=f"mocap folder {default_mocap_dir()} not found (set PCNNPOSE_MOCAP)")
 
 
 def depth_of_stimulus(s, params=DEFAULT):

@@ -3,6 +3,7 @@ their skeleton neighbours; shapes scale as asked."""
 
 import numpy as np
 import pytest
+from scenes import needs_mocap
 
 from sim.body import JOINT_NAMES, BodyShape, J, body_primitives, joint_radii, part_neighbours
 from sim.camera import Camera
@@ -11,12 +12,6 @@ from sim.motion import bvh_motion, pose_from_params, procedural_motion
 from sim.render import Renderer, label_parts
 
 SHAPE = BodyShape(height_m=1.75, girth=1.1, limb=1.0)
-
-
-@pytest.fixture(scope="module")
-def mocap_dir():
-    d = default_mocap_dir()
-    return d if d.is_dir() else None
 
 
 def render_person(joints_local, shape=SHAPE, yaw=180.0, depth=3.3):
@@ -66,21 +61,29 @@ def test_visible_joints_project_onto_their_own_part(pose, yaw):
     assert checked >= 6 and not wrong
 
 
-def test_visible_joints_in_procedural_and_mocap_motion(mocap_dir):
-    rng = np.random.default_rng(4)
+def _visible_joint_check(sources, min_checked):
     checked = wrong = 0
-    sources = [procedural_motion(kind, SHAPE, 3, 30.0, rng).joints[1]
-               for kind in ("walk", "taiji", "bend", "sit_chair", "lie_floor", "two_arm")]
-    if mocap_dir is not None:
-        for name in ("002_01.bvh", "002_06.bvh", "005_12.bvh"):
-            sources.append(bvh_motion(mocap_dir / name, SHAPE, 2, 30.0, rng).joints[0])
     for joints in sources:
         c, w = visible_joint_errors(*render_person(joints), SHAPE)
         checked += c
         wrong += len(w)
     # Limbs crossing in front of each other can make a joint's pixel belong to the part that
     # crosses right there; it must stay rare.
-    assert checked > 60 and wrong <= 0.05 * checked
+    assert checked >= min_checked and wrong <= 0.05 * checked
+
+
+def test_visible_joints_in_procedural_motion():
+    rng = np.random.default_rng(4)
+    _visible_joint_check([procedural_motion(kind, SHAPE, 3, 30.0, rng).joints[1]
+                          for kind in ("walk", "taiji", "bend", "sit_chair", "lie_floor",
+                                       "two_arm")], 45)
+
+
+@needs_mocap
+def test_visible_joints_in_mocap_motion():
+    rng = np.random.default_rng(4)
+    _visible_joint_check([bvh_motion(default_mocap_dir() / name, SHAPE, 2, 30.0, rng).joints[0]
+                          for name in ("002_01.bvh", "002_06.bvh", "005_12.bvh")], 20)
 
 
 def touching_pairs(parts, z, max_step=0.02):

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
+from scenes import needs_mocap
 
 from golden.params import DEFAULT
 from golden.pcnn import FrameError
@@ -59,6 +60,7 @@ def _tiny_paper(tmp_path):
     return data
 
 
+@needs_mocap
 def test_train_and_eval_parts(tmp_path, capsys):
     """Train a small tree on 3 training clips, evaluate it on the test clip with the forest
     baseline and the plots; the JSON fields of DESIGN.md 7."""
@@ -95,6 +97,7 @@ def test_train_and_eval_parts(tmp_path, capsys):
     assert json.loads(out.read_text())["training_pixels"]["data"] == [str(data)]
 
 
+@needs_mocap
 def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     """The issue-6 tasks on a tiny paper-preset render: the JSON fields of DESIGN.md 7, and
     a posture tree trained with ``train --task posture`` used by ``eval --posture-model``."""
@@ -124,6 +127,7 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     assert "per_part" in j["parts"] and "pixel" in j["detection"]
 
 
+@needs_mocap
 def test_train_takes_the_training_clips_of_several_folders(tmp_path, capsys):
     """``train --data A B``: the training splits of both folders, each clip once."""
     import shutil
@@ -281,6 +285,7 @@ def test_host_rejects_bad_frames():
         host.run([np.zeros((16, 6), dtype=np.uint16)])
 
 
+@needs_mocap
 def test_eval_reads_each_clip_only_when_it_is_reached(tmp_path, monkeypatch):
     """``clip_paths`` picks the split from each file's meta without reading frames, and the pose
     evaluations keep a clip's ground truth, not its frames: a folder of thousands of clips must

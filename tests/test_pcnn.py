@@ -282,6 +282,21 @@ def test_engine_other_lane_counts(lanes, width):
     _check(out, frames, p, "both")
 
 
+def test_engine_capture_waits_for_the_linking_threshold():
+    """A gradient of tau per pixel: far pixels are captured by a similar neighbour that fired
+    earlier, but not before their own linking threshold t1 (T = min(t0, max(t1, T_j)))."""
+    p = SMALL
+    yy, xx = np.mgrid[0:p.height, 0:p.width]
+    d = (1000 + p.tau * (1 << p.shift) * xx + 10 * yy).astype(np.uint16)
+    ref = pcnn.ref_pcnn(d, p)
+    _, t1 = pcnn.first_times(pcnn.stimulus(d, p), p)
+    left = np.full_like(ref.t, p.never)
+    left[:, 1:] = ref.t[:, :-1]
+    assert ((ref.t == t1) & (left < t1)).sum() > p.height, "t1 must bind somewhere"
+    out = rtl_pcnn(p, [d], **_stalls("both", 4))
+    _check(out, [d], p, "both")
+
+
 def test_engine_max_sweeps_flag():
     p = DEFAULT.replace(width=18, height=9, max_sweeps=3)
     d = spiral_frame(9, 18, p)

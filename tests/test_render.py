@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scenes import needs_mocap
 
 from sim.body import Primitive
 from sim.camera import Camera, Intrinsics
@@ -128,6 +129,7 @@ def test_bench_render_reports_speed():
     assert out["render_frames_per_s"] > 0 and out["render_frames"] == 2
 
 
+@needs_mocap
 def test_the_person_stays_inside_the_room():
     """Every joint of every frame stays WALL_CLEARANCE_M inside the walls and below the ceiling,
     for the paper preset's 150 scenes (10 of them walked through a wall before the room was
