@@ -156,7 +156,7 @@ def cmd_sim(args):
         what = "" if args.waves_frame is None else f" (frame {args.waves_frame} only)"
         print(f"waves: {args.waves}{what}")
     res = rep.to_json()
-    pose = _sim_pose(rep, clip, params) if top == "top" else None
+    pose = _sim_pose(rep, clip, params, frames) if top == "top" else None
     if pose is not None:
         res["pose"] = pose["json"]
     _write_json(args.json, res)
@@ -180,14 +180,16 @@ def cmd_sim(args):
     return 0 if rep.mismatches == 0 else 1
 
 
-def _sim_pose(rep, clip, params):
-    """Key points in metres, posture and the fall alarm from the hardware's key-point sums;
-    prints a line per frame."""
+def _sim_pose(rep, clip, params, frames):
+    """Key points in metres, posture and the fall alarm from the hardware's key-point sums
+    (and the top of its person mask); prints a line per frame."""
+    import numpy as np
+
     from golden.tree import PART_NAMES
 
     from .camera import Intrinsics
     from .pose_eval import camera_of, stream_pose, sums_of_summary
-    from .posture import PostureModel, PostureModelError
+    from .posture import PostureModel, PostureModelError, mask_top
     try:
         pm = PostureModel.load()
     except PostureModelError as e:
@@ -199,7 +201,9 @@ def _sim_pose(rep, clip, params):
         intr = Intrinsics.from_fov(params.width, params.height)
         cam, fps = Camera(intrinsics=intr), 30.0
     sums = [sums_of_summary(f.hw) for f in rep.frames]
-    pose = stream_pose(sums, intr, cam, fps, params, pm)
+    top = mask_top(np.stack([frames[f.index] for f in rep.frames]),
+                   np.stack([f.hw["person"].astype(bool) for f in rep.frames]), intr, cam)
+    pose = stream_pose(sums, intr, cam, fps, params, pm, top=top)
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("key points (camera x, y, z in m, from the hardware's key-point sums) and posture:")

@@ -227,6 +227,33 @@ def train_posture(X, y, max_depth=POSTURE_DEPTH, min_leaf=POSTURE_MIN_LEAF, seed
                                 "min_leaf": min_leaf, "seed": seed})
 
 
+#: The mask top (:func:`mask_top`) is this percentile of the person pixels' heights: a robust
+#: maximum (a few flying pixels at the edge of the head do not move it).
+TOP_PERCENTILE = 98
+#: A frame with fewer person pixels has no mask top.
+TOP_MIN_PIXELS = 20
+
+
+def mask_top(depth, mask, intrinsics, camera):
+    """(T,) the world height (m) of the top of each frame's person mask: the
+    ``TOP_PERCENTILE``-th percentile of the heights of its valid pixels (``mask`` (T, H, W)
+    bool, e.g. the chip's person bits; ``depth`` (T, H, W) mm). NaN where the mask has fewer
+    than ``TOP_MIN_PIXELS`` valid pixels. It needs no body-part label, so wrong labels do not
+    move it (:class:`FallAlarm`)."""
+    depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
+    if depth.shape != mask.shape or depth.ndim != 3:
+        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
+    mask = mask & (depth > 0)
+    v, u = np.mgrid[0:depth.shape[1], 0:depth.shape[2]]
+    out = np.full(len(depth), np.nan)
+    for k in range(len(depth)):
+        m = mask[k]
+        if m.sum() >= TOP_MIN_PIXELS:
+            z = camera.camera_to_world(intrinsics.backproject(u[m], v[m], depth[k][m]))[:, 2]
+            out[k] = np.percentile(z, TOP_PERCENTILE)
+    return out
+
+
 @dataclass
 class FallAlarm:
     """Causal fall detector over a clip's frames.
@@ -240,8 +267,15 @@ class FallAlarm:
     has been seen only lying low (upper body at most ``lying_m``), or not seen well, for the
     last ``low_s``: the person must end up lying low, or out of sight (a person lying on the
     floor near an SR4000 mounted at 1.2 m is below its field of view). After an alarm it
-    re-arms when the person is seen above ``lying_m``. The figures were set on the training
-    split and a development render (docs/keypoints.md 4).
+    re-arms when the person is seen above ``lying_m``.
+
+    Given the person mask's top (:func:`mask_top`), the drop must show there too: at some
+    well-seen frame from the drop's first until ``hold_s`` later, the mask top is
+    ``top_drop_m`` or more below its highest of the ``window_s`` before; else the drop is
+    cancelled. Key points can fall fast where the body does
+    not (a slow lie-down whose parts the tree mislabels as the body turns); the mask's top does
+    not depend on the labels. The figures were set on the training split and development
+    renders (docs/keypoints.md 4).
     """
 
     drop_m: float = 0.4
@@ -249,19 +283,27 @@ class FallAlarm:
     lying_m: float = 0.5
     hold_s: float = 0.8
     low_s: float = 0.5
+    top_drop_m: float = 0.4
 
-    def run(self, world, conf, fps, cut=None):
+    def run(self, world, conf, fps, cut=None, top=None):
         """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
         is cut by the left, right or top edge of the image (:func:`cut_by_edge`); they do
-        not count as seeing the person well (walking out of view looks like a drop)."""
+        not count as seeing the person well (walking out of view looks like a drop). ``top``
+        (T,): the mask top's height (:func:`mask_top`; NaN = none); without it the mask top
+        is not consulted."""
         h = upper_height(world, conf)
         seen = (np.asarray(conf) >= MIN_CONF).sum(axis=1) >= SEEN_PARTS
         if cut is not None:
             seen &= ~np.asarray(cut, dtype=bool)
+        if top is not None:
+            top = np.asarray(top, dtype=np.float64)
+            if top.shape != h.shape:
+                raise ValueError(f"top has shape {top.shape}, the clip has {len(h)} frames")
+            top_seen = seen & np.isfinite(top)
         win = max(1, int(round(self.window_s * fps)))
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))
-        fired, start, armed, last_high = [], None, True, None
+        fired, start, armed, last_high, top_ok = [], None, True, None, False
         for k in range(len(h)):
             past = [a for a in range(max(0, k - win), k) if seen[a]]
             dropping = bool(seen[k] and past and max(h[a] for a in past) - h[k] >= self.drop_m)
@@ -272,8 +314,13 @@ class FallAlarm:
                 if start is None:
                     armed = True
             if armed and start is None and dropping:
-                start = k
-            if (start is not None and k - start >= hold
+                start, top_ok = k, top is None
+            if start is not None and not top_ok and top_seen[k]:
+                tops = [top[a] for a in range(max(0, k - win), k) if top_seen[a]]
+                top_ok = bool(tops) and max(tops) - top[k] >= self.top_drop_m
+            if start is not None and not top_ok and k - start >= hold:
+                start = None                 # the key points dropped, the body did not
+            if (start is not None and top_ok and k - start >= hold
                     and (last_high is None or k - last_high >= low)):
                 fired.append(k)
                 start, armed = None, False

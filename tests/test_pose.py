@@ -20,6 +20,7 @@ from sim.posture import (
     PostureModel,
     PostureModelError,
     cut_by_edge,
+    mask_top,
     postures,
     train_posture,
 )
@@ -186,6 +187,49 @@ def test_fall_alarm_is_not_pulled_down_by_two_wrong_key_points():
     assert FallAlarm().run(w, c, 30.0) == []
     three = np.median(w[:, [J["head"], J["neck"], J["torso"]], 2], axis=1)
     assert three[k0 - 1] - three[k0 + 8] > FallAlarm.drop_m and three[-1] < FallAlarm.lying_m
+
+
+def test_fall_alarm_needs_the_mask_top_to_drop_too():
+    """Key points that fall fast while the body lies down slowly (the tree mislabelling its
+    parts as it turns, a test clip's false alarm, docs/keypoints.md 4): the mask's top
+    drops slowly, so no alarm; the same key points with a fast-dropping top are a fall."""
+    upper = _ramp(1.3, 0.2, 0.5)
+    w, c = _track(upper)
+    assert len(FallAlarm().run(w, c, 30.0)) == 1
+    slow = np.concatenate([np.full(30, 1.5), np.linspace(1.5, 0.4, 4 * 30)])[:len(upper)]
+    assert FallAlarm().run(w, c, 30.0, top=slow) == []
+    fast = upper + 0.2
+    assert len(FallAlarm().run(w, c, 30.0, top=fast)) == 1
+    # a drop of the top after the hold (e.g. an arm lowered while lying) does not revive it
+    late = slow.copy()
+    late[30 + 15 + 30:] -= 0.5
+    assert FallAlarm().run(w, c, 30.0, top=late) == []
+    # a top missing in the frames of the drop: no evidence, no alarm
+    gap = fast.copy()
+    gap[25:30 + 15 + 24] = np.nan
+    assert FallAlarm().run(w, c, 30.0, top=gap) == []
+    with pytest.raises(ValueError, match="frames"):
+        FallAlarm().run(w, c, 30.0, top=fast[:-1])
+
+
+def test_mask_top_is_the_height_of_the_person_masks_top():
+    # a camera 1.2 m up looking level at a wall 3 m away: pixel row v is at height
+    # 1.2 - (v - cy) / fy * 3; the mask covers rows 20..59 of columns 30..39
+    cam = Camera(intrinsics=INTR, height_m=1.2, pitch_deg=0.0)
+    depth = np.full((2, INTR.height, INTR.width), 3000, dtype=np.uint16)
+    mask = np.zeros(depth.shape, dtype=bool)
+    mask[0, 20:60, 30:40] = True
+    mask[1, 20:21, 30:40] = True                    # 10 pixels: too few
+    top = mask_top(depth, mask, INTR, cam)
+    row = lambda v: 1.2 - (v - INTR.cy) / INTR.fy * 3.0      # noqa: E731
+    assert row(21) < top[0] <= row(20) and np.isnan(top[1])
+    # invalid pixels are not the person (back-projected they would sit at the camera, 1.2 m)
+    mask[0] = False
+    mask[0, 100:140, 30:40] = True
+    depth[0, 100:102] = 0
+    assert row(103) < mask_top(depth, mask, INTR, cam)[0] <= row(102) < 1.2
+    with pytest.raises(ValueError, match="same"):
+        mask_top(depth, mask[:, 1:], INTR, cam)
 
 
 def test_fall_alarm_ignores_a_person_cut_by_the_image_edge():
