@@ -189,7 +189,7 @@ def _sim_pose(rep, clip, params, frames):
 
     from .camera import Intrinsics
     from .pose_eval import camera_of, stream_pose, sums_of_summary
-    from .posture import PostureModel, PostureModelError, mask_top
+    from .posture import PostureModel, PostureModelError, mask_at_edge, mask_top
     try:
         pm = PostureModel.load()
     except PostureModelError as e:
@@ -201,9 +201,10 @@ def _sim_pose(rep, clip, params, frames):
         intr = Intrinsics.from_fov(params.width, params.height)
         cam, fps = Camera(intrinsics=intr), 30.0
     sums = [sums_of_summary(f.hw) for f in rep.frames]
-    top = mask_top(np.stack([frames[f.index] for f in rep.frames]),
-                   np.stack([f.hw["person"].astype(bool) for f in rep.frames]), intr, cam)
-    pose = stream_pose(sums, intr, cam, fps, params, pm, top=top)
+    depth = np.stack([frames[f.index] for f in rep.frames])
+    person = np.stack([f.hw["person"].astype(bool) for f in rep.frames])
+    pose = stream_pose(sums, intr, cam, fps, params, pm, top=mask_top(depth, person, intr, cam),
+                       top_edge=mask_at_edge(person, depth))
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("key points (camera x, y, z in m, from the hardware's key-point sums) and posture:")

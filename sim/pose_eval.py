@@ -41,8 +41,9 @@ SEEN_PIXELS = 100
 class ClipPose:
     """Per frame of one clip: key points ``kp`` (T, 15, 3) camera metres (NaN = none), their
     confidence ``conf`` (T, 15) (weight sums), the same in world coordinates ``world`` (Z up,
-    floor at 0), the ROI pixel count ``roi_pixels`` (T,) and the height of the ROI's top
-    ``top`` (T,) (``sim.posture.mask_top``; the fall alarm's check of a drop)."""
+    floor at 0), the ROI pixel count ``roi_pixels`` (T,), and the height of the ROI's top
+    ``top`` (T,) and whether the ROI touches the image edge ``top_edge`` (T,)
+    (``sim.posture.mask_top``, ``mask_at_edge``: the fall alarm's second view of a drop)."""
 
     kp: np.ndarray
     conf: np.ndarray
@@ -52,6 +53,7 @@ class ClipPose:
     fps: float
     name: str = ""
     top: np.ndarray | None = None
+    top_edge: np.ndarray | None = None
 
 
 def camera_of(clip):
@@ -105,14 +107,15 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
         kp[k] = key_points(sums, intr.fx, intr.fy, intr.cx, intr.cy, params, offsets)
         conf[k] = sums.w
         roi_px[k] = int((part > 0).sum())
-    from .posture import mask_top
+    from .posture import mask_at_edge, mask_top
     cam = camera_of(clip)
     world = cam.camera_to_world(kp)
     if masks is None and clip.person is not None:     # true part labels: the true person
         masks = clip.person
     return ClipPose(kp, conf, world, roi_px, int(clip.meta.get("lead_in", 0)),
                     float(clip.meta.get("fps", 30.0)),
-                    top=None if masks is None else mask_top(clip.depth, masks, intr, cam))
+                    top=None if masks is None else mask_top(clip.depth, masks, intr, cam),
+                    top_edge=None if masks is None else mask_at_edge(masks, clip.depth))
 
 
 def visible(clip, k):
@@ -289,7 +292,8 @@ def posture_eval(items, pmodel, alarm=None):
     missed, false_clips = [], []
     for clip, pose in items:
         fired = alarm.run(pose.world, pose.conf, pose.fps,
-                          cut_by_edge(pose.kp, pose.conf, clip.intrinsics), top=pose.top)
+                          cut_by_edge(pose.kp, pose.conf, clip.intrinsics), top=pose.top,
+                          top_edge=pose.top_edge)
         name = pose.name
         if fall_events(clip.posture):
             falls += 1
@@ -328,10 +332,11 @@ def sums_of_summary(hw):
 
 
 def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alarm=None,
-                top=None):
+                top=None, top_edge=None):
     """Key points, posture and fall alarm of consecutive frames from their key-point sums
-    (what the host does with the hardware's summaries; ``top``: the person mask's top,
-    ``sim.posture.mask_top`` of the hardware's person bits). Returns a dict of per-frame lists:
+    (what the host does with the hardware's summaries; ``top``, ``top_edge``: the person
+    mask's top and edge flags, ``sim.posture.mask_top`` and ``mask_at_edge`` of the hardware's
+    person bits). Returns a dict of per-frame lists:
     ``kp`` (camera m), ``world``, ``uv`` (pixels), ``present``, ``posture``, and ``alarms``
     (frame positions where the fall alarm fired)."""
     from .posture import FallAlarm, PostureModel, cut_by_edge, postures
@@ -342,7 +347,7 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     pm = PostureModel.load() if pmodel is None else pmodel
     posture = postures(pm, world, conf, fps)
     alarm = FallAlarm() if alarm is None else alarm
-    fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top)
+    fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top, top_edge=top_edge)
     uv = np.stack([s.centroids()[:, :2] for s in sums])
     return {"kp": kp, "world": world, "uv": uv, "present": np.isfinite(kp[..., 0]),
             "posture": [str(p) for p in posture], "alarms": fired}

@@ -254,6 +254,20 @@ def mask_top(depth, mask, intrinsics, camera):
     return out
 
 
+def mask_at_edge(mask, depth=None):
+    """(T,) bool: the person mask (T, H, W) has a pixel (with valid ``depth``, when given)
+    within ``EDGE_PX`` of the image's left, right or top edge: its top may be where the image
+    ends, not where the person does (:class:`FallAlarm`)."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 3:
+        raise ValueError(f"mask must be (T, H, W), not {mask.shape}")
+    if depth is not None:
+        mask = mask & (np.asarray(depth) > 0)
+    e = EDGE_PX
+    return mask[:, :, :e].any(axis=(1, 2)) | mask[:, :, -e:].any(axis=(1, 2)) | mask[:, :e, :].any(
+        axis=(1, 2))
+
+
 @dataclass
 class FallAlarm:
     """Causal fall detector over a clip's frames.
@@ -269,13 +283,19 @@ class FallAlarm:
     floor near an SR4000 mounted at 1.2 m is below its field of view). After an alarm it
     re-arms when the person is seen above ``lying_m``.
 
-    Given the person mask's top (:func:`mask_top`), the drop must show there too: at some
-    well-seen frame from the drop's first until ``hold_s`` later, the mask top is
-    ``top_drop_m`` or more below its highest of the ``window_s`` before; else the drop is
-    cancelled. Key points can fall fast where the body does
-    not (a slow lie-down whose parts the tree mislabels as the body turns); the mask's top does
-    not depend on the labels. The figures were set on the training split and development
-    renders (docs/keypoints.md 4).
+    Given the person mask's top (:func:`mask_top`, :func:`mask_at_edge`), which needs no part
+    label, the alarm uses it twice. A *top drop* at a frame: the mask top is ``top_drop_m`` or
+    more below its highest of the ``window_s`` before (frames with a mask top).
+
+    * A key-point drop must be confirmed by a top drop at some frame from its first until
+      ``hold_s`` later, else it is cancelled: key points can fall fast where the body does not
+      (a slow lie-down whose parts the tree mislabels as the body turns).
+    * A top drop at a frame the key points do not see well starts a drop too, unless the mask
+      touches the left, right or top edge: a falling person often reaches the image edge or
+      loses most part labels before the key points show the drop, while a person walking out
+      of the view leaves a low sliver of mask at the edge.
+
+    The figures were set on the training split and development renders (docs/keypoints.md 4).
     """
 
     drop_m: float = 0.4
@@ -285,21 +305,26 @@ class FallAlarm:
     low_s: float = 0.5
     top_drop_m: float = 0.4
 
-    def run(self, world, conf, fps, cut=None, top=None):
+    def run(self, world, conf, fps, cut=None, top=None, top_edge=None):
         """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
         is cut by the left, right or top edge of the image (:func:`cut_by_edge`); they do
         not count as seeing the person well (walking out of view looks like a drop). ``top``
-        (T,): the mask top's height (:func:`mask_top`; NaN = none); without it the mask top
-        is not consulted."""
+        (T,) and ``top_edge`` (T,) bool, given together: the mask top's height
+        (:func:`mask_top`; NaN = none) and whether the mask touches the edge
+        (:func:`mask_at_edge`); without them the key points alone decide."""
         h = upper_height(world, conf)
         seen = (np.asarray(conf) >= MIN_CONF).sum(axis=1) >= SEEN_PARTS
         if cut is not None:
             seen &= ~np.asarray(cut, dtype=bool)
+        if (top is None) != (top_edge is None):
+            raise ValueError("the mask top needs its edge flags: give top and top_edge together")
         if top is not None:
             top = np.asarray(top, dtype=np.float64)
-            if top.shape != h.shape:
-                raise ValueError(f"top has shape {top.shape}, the clip has {len(h)} frames")
-            top_seen = seen & np.isfinite(top)
+            top_edge = np.asarray(top_edge, dtype=bool)
+            if top.shape != h.shape or top_edge.shape != h.shape:
+                raise ValueError(f"top {top.shape} and top_edge {top_edge.shape}: the clip has "
+                                 f"{len(h)} frames")
+            has_top = np.isfinite(top)
         win = max(1, int(round(self.window_s * fps)))
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))
@@ -307,17 +332,23 @@ class FallAlarm:
         for k in range(len(h)):
             past = [a for a in range(max(0, k - win), k) if seen[a]]
             dropping = bool(seen[k] and past and max(h[a] for a in past) - h[k] >= self.drop_m)
+            top_drop = False
+            if top is not None and has_top[k]:
+                tops = [top[a] for a in range(max(0, k - win), k) if has_top[a]]
+                top_drop = bool(tops) and max(tops) - top[k] >= self.top_drop_m
             if seen[k] and h[k] > self.lying_m:
                 last_high = k
                 if not dropping:
                     start = None
                 if start is None:
                     armed = True
-            if armed and start is None and dropping:
-                start, top_ok = k, top is None
-            if start is not None and not top_ok and top_seen[k]:
-                tops = [top[a] for a in range(max(0, k - win), k) if top_seen[a]]
-                top_ok = bool(tops) and max(tops) - top[k] >= self.top_drop_m
+            if armed and start is None:
+                if dropping:
+                    start, top_ok = k, top is None
+                elif top_drop and not seen[k] and not top_edge[k]:
+                    start, top_ok = k, True
+            if start is not None and top_drop:
+                top_ok = True
             if start is not None and not top_ok and k - start >= hold:
                 start = None                 # the key points dropped, the body did not
             if (start is not None and top_ok and k - start >= hold

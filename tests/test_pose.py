@@ -20,6 +20,7 @@ from sim.posture import (
     PostureModel,
     PostureModelError,
     cut_by_edge,
+    mask_at_edge,
     mask_top,
     postures,
     train_posture,
@@ -189,27 +190,65 @@ def test_fall_alarm_is_not_pulled_down_by_two_wrong_key_points():
     assert three[k0 - 1] - three[k0 + 8] > FallAlarm.drop_m and three[-1] < FallAlarm.lying_m
 
 
+def _edge(top, value=False):
+    return np.full(len(top), value)
+
+
 def test_fall_alarm_needs_the_mask_top_to_drop_too():
     """Key points that fall fast while the body lies down slowly (the tree mislabelling its
-    parts as it turns, a test clip's false alarm, docs/keypoints.md 4): the mask's top
+    parts as it turns, a development clip's false alarm, docs/keypoints.md 4): the mask's top
     drops slowly, so no alarm; the same key points with a fast-dropping top are a fall."""
     upper = _ramp(1.3, 0.2, 0.5)
     w, c = _track(upper)
     assert len(FallAlarm().run(w, c, 30.0)) == 1
     slow = np.concatenate([np.full(30, 1.5), np.linspace(1.5, 0.4, 4 * 30)])[:len(upper)]
-    assert FallAlarm().run(w, c, 30.0, top=slow) == []
+    assert FallAlarm().run(w, c, 30.0, top=slow, top_edge=_edge(slow)) == []
     fast = upper + 0.2
-    assert len(FallAlarm().run(w, c, 30.0, top=fast)) == 1
+    assert len(FallAlarm().run(w, c, 30.0, top=fast, top_edge=_edge(fast))) == 1
     # a drop of the top after the hold (e.g. an arm lowered while lying) does not revive it
     late = slow.copy()
     late[30 + 15 + 30:] -= 0.5
-    assert FallAlarm().run(w, c, 30.0, top=late) == []
+    assert FallAlarm().run(w, c, 30.0, top=late, top_edge=_edge(late)) == []
     # a top missing in the frames of the drop: no evidence, no alarm
     gap = fast.copy()
     gap[25:30 + 15 + 24] = np.nan
-    assert FallAlarm().run(w, c, 30.0, top=gap) == []
+    assert FallAlarm().run(w, c, 30.0, top=gap, top_edge=_edge(gap)) == []
     with pytest.raises(ValueError, match="frames"):
-        FallAlarm().run(w, c, 30.0, top=fast[:-1])
+        FallAlarm().run(w, c, 30.0, top=fast[:-1], top_edge=_edge(fast[:-1]))
+    with pytest.raises(ValueError, match="together"):
+        FallAlarm().run(w, c, 30.0, top=fast)
+
+
+def test_fall_alarm_sees_a_fall_in_the_mask_top_when_the_key_points_lose_the_person():
+    """A fall during which the key points stop seeing the person well (the body reaches the
+    image edge, the part labels go) before the upper body is 0.4 m lower: the mask top still
+    shows the drop. A person walking out of the side of the view leaves a low sliver of mask
+    at the edge: no alarm."""
+    upper = _ramp(1.3, 0.2, 0.5)
+    w, c = _track(upper)
+    k_lost = 30 + 4                                  # 0.3 m into the fall
+    assert upper[30] - upper[k_lost] < FallAlarm.drop_m
+    c[k_lost:] = 0
+    assert FallAlarm().run(w, c, 30.0) == []
+    top = upper + 0.2
+    fired = FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))
+    assert len(fired) == 1 and fired[0] >= k_lost
+    assert FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top, True)) == []
+    # a top that does not drop far enough is no fall
+    shallow = np.maximum(top, top[30] - 0.3)
+    assert FallAlarm().run(w, c, 30.0, top=shallow, top_edge=_edge(top)) == []
+
+
+def test_mask_at_edge():
+    mask = np.zeros((4, 20, 30), dtype=bool)
+    mask[0, 10, 10] = True                          # inside
+    mask[1, 10, 2] = True                           # left
+    mask[2, 2, 15] = True                           # top
+    mask[3, 19, 15] = True                          # bottom: the floor is not the edge here
+    assert mask_at_edge(mask).tolist() == [False, True, True, False]
+    depth = np.ones(mask.shape, dtype=np.uint16)
+    depth[1, 10, 2] = 0                             # an invalid pixel is no person
+    assert mask_at_edge(mask, depth).tolist() == [False, False, True, False]
 
 
 def test_mask_top_is_the_height_of_the_person_masks_top():
