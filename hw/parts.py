@@ -333,16 +333,6 @@ class Parts(wiring.Component):
         # ---- classify: sequencer, I0 (step) .. I1 (geometry) .. I2 (corners) .. +LATENCY
         # (corner data) .. (box sum) .. (compare) .. (leaf read) .. FIFO
         bucket = Signal(range(SCALES))
-        empty = Signal()                     # no ROI pixel in the frame (set at DRAIN)
-
-        def times(v, c):
-            # v * c for a constant c, as a sum of shifts (adders, not a multiplier block)
-            terms = [v << i for i in range(c.bit_length()) if c >> i & 1]
-            out = terms[0] if terms else Const(0)
-            for t in terms[1:]:
-                out = out + t
-            return out
-
         gbase = Signal(range(SCALES * NB))
         tbase = Signal(range(SCALES * L))
         sx, sy, sa = Signal(range(W)), Signal(range(H + 1)), Signal(range(P + W + 1))
@@ -580,7 +570,7 @@ class Parts(wiring.Component):
             with m.Case(DRAIN):
                 with m.If(~pipe_busy):
                     m.d.sync += [state.eq(DIV), rem.eq(nsum), quo.eq(0),
-                                 dstep.eq(DIV_STEPS - 1), empty.eq(count == 0)]
+                                 dstep.eq(DIV_STEPS - 1)]
             with m.Case(DIV):
                 sh = Signal(SB + DIV_STEPS)
                 m.d.comb += sh.eq(count << dstep)
@@ -590,13 +580,10 @@ class Parts(wiring.Component):
                 with m.If(dstep == 0):
                     m.d.sync += state.eq(BASE)
             with m.Case(BASE):
-                # ``empty`` registered at DRAIN and the table bases as shifted sums: the 16-bit
-                # zero test and a multiplier block between ``count`` and ``tbase`` were the
-                # chip's slowest path (12.4 ns, docs/chip.md 6)
-                k = Mux(empty, 0, quo >> 2)
-                m.d.sync += [bucket.eq(k), gbase.eq(times(k, NB)), tbase.eq(times(k, L)),
-                             sx.eq(xmin), sy.eq(Mux(empty, ymax + 1, ymin)),
-                             scan_done.eq(empty),
+                k = Mux(count == 0, 0, quo >> 2)
+                m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
+                             sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
+                             scan_done.eq(count == 0),
                              sa.eq(ymin * W + xmin), rv.eq(0), r2v.eq(0), qv.eq(0),
                              state.eq(SCAN)]
             with m.Case(SCAN):
