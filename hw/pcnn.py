@@ -58,10 +58,8 @@ class Neuron(wiring.Component):
         L = min(L, min over linked neighbours j of L_j)     (linked: similar, same T, fired)
 
     to ``h = min(t0, max(t1, m7))`` (``m7``: the minimum over the seven other neighbours) and
-    ``b`` (the label minimum of the centre and the seven): stage 1 registers the similarity and
-    equality tests, stage 2 the candidates (``max(t1, T_j)`` for a similar neighbour, as ``h`` is
-    also ``min(t0, min_j max(t1, T_j))``), stages 3-5 the minimum trees, one comparator level a
-    stage; ``t0``/``t1`` come from a table of the threshold ramp. The left neighbour's new
+    ``b`` (the label minimum of the centre and the seven), in trees of at most two comparator
+    levels a stage; ``t0``/``t1`` come from a table of the threshold ramp. The left neighbour's new
     value only exists one cycle before the result is due, so :class:`PcnnEngine` applies it in its
     last stage: ``T = min(h, max(t1, T_left))`` and one label comparison when similar.
 
@@ -137,50 +135,36 @@ class Neuron(wiring.Component):
                 out.append(stage(f"{name}{len(values) - 1}", width, values[-1]))
             return out
 
-        # Stage 1: the similarity and firing-time equality tests, registered (off the window's
-        # registers: one carry chain and a range test). |s_c - s_j| <= tau is the 9-bit
-        # difference d = s_c - s_j inside -tau .. tau.
+        # Stage 1: similarity and link tests, masked candidates for the seven neighbours.
         c = self.centre
+        fired = c.t != never
         sim = []
         for j in range(8):
             s_j = self.nb[j].s
-            d = (c.s - s_j)[:9].as_signed()
-            sim.append(stage(f"sim{j}", 1, self.present[j] & (c.s != 0) & (s_j != 0)
-                             & (d >= -p.tau) & (d <= p.tau)))
-        others = (0, 1, 2, 4, 5, 6, 7)
-        teq = {j: stage(f"teq{j}", 1, self.nb[j].t == c.t) for j in others}
-        nbt = {j: stage(f"nbt{j}", tb, self.nb[j].t) for j in others}
-        nbl = {j: stage(f"nbl{j}", lb, self.nb[j].lab) for j in others}
-        c1 = stage("c1", word, c)
+            diff = Mux(c.s > s_j, c.s - s_j, s_j - c.s)
+            sim.append(self.present[j] & (c.s != 0) & (s_j != 0) & (diff <= p.tau))
         m.d.comb += [ramp_rd.addr.eq(c.s), ramp_rd.en.eq(self.en)]
-
-        # Stage 2: the masked candidates. T = min(t0, max(t1, min_j T_j)) is
-        # min(t0, min_j max(t1, T_j)) (min and max distribute), so each candidate takes its max
-        # with t1 here and the minimum tree below is one comparator level a stage; an
-        # unsimilar neighbour is ``never`` (>= t1).
-        ramp = ramp_rd.data
-        fired = c1.t != never
         ct, cl = [], []
-        for j in others:
-            ct.append(stage(f"ct{j}", tb, Mux(sim[j], Mux(ramp.t1 > nbt[j], ramp.t1, nbt[j]),
-                                              never)))
-            cl.append(stage(f"cl{j}", lb, Mux(sim[j] & fired & teq[j], nbl[j], lmax)))
-        ct.append(stage("ct_t0", tb, ramp.t0))
-        c2 = stage("c2", word, c1)
-        ramp2 = stage("ramp2", ramp_layout(p), ramp)
+        for j in (0, 1, 2, 4, 5, 6, 7):
+            nbj = self.nb[j]
+            ct.append(stage(f"ct{j}", tb, Mux(sim[j], nbj.t, never)))
+            cl.append(stage(f"cl{j}", lb, Mux(sim[j] & fired & (nbj.t == c.t), nbj.lab, lmax)))
+        c2 = stage("c2", word, c)
 
-        # Stages 3-5: the minima, h and b.
-        ct, cl = halve(ct, tb, "t3_"), halve(cl + [c2.lab], lb, "l3_")
-        ct, cl = halve(ct, tb, "t4_"), halve(cl, lb, "l4_")
-        (h,), (b,) = halve(ct, tb, "h5_"), halve(cl, lb, "b5_")
+        # Stages 2-4: the minima; stage 5: h.
+        ramp2 = stage("ramp2", ramp_layout(p), ramp_rd.data)
+        ct, cl = halve(ct, tb, "t2_"), halve(cl + [c2.lab], lb, "l2_")
+        ct, cl = halve(ct, tb, "t3_"), halve(cl, lb, "l3_")
+        (m7,), (b4,) = halve(ct, tb, "t4_"), halve(cl, lb, "l4_")
         ramp4 = carry("ramp", ramp_layout(p), ramp2, 2)
+        up = Mux(ramp4.t1 > m7, ramp4.t1, m7)
         m.d.comb += [
-            self.h.eq(h),
+            self.h.eq(stage("h5", tb, Mux(ramp4.t0 < up, ramp4.t0, up))),
             self.t1.eq(stage("t1_5", tb, ramp4.t1)),
-            self.b.eq(b),
+            self.b.eq(stage("b5", lb, b4)),
             self.out_valid.eq(carry("v", 1, self.valid, 5)),
-            self.out_centre.eq(carry("c", word, c2, 3)),
-            self.sim_left.eq(carry("sim_left", 1, sim[3], 4)),
+            self.out_centre.eq(carry("c", word, c2, 4)),
+            self.sim_left.eq(carry("sim_left", 1, sim[3], 5)),
         ]
         return m
 
