@@ -88,6 +88,7 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
               parts=None):
     """Key points of every frame of ``clip`` (the lead-in too: the fall alarm needs it).
     ``parts`` (T, H, W) replaces the tree's labels (weight 255 each), e.g. the ground truth."""
+    from .posture import mask_at_edge, mask_top
     intr = clip.intrinsics
     tab = model.tables(intr.fx, intr.fy, params) if parts is None else None
     masks = _masks(clip, roi, params, dp) if parts is None else None
@@ -107,7 +108,6 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
         kp[k] = key_points(sums, intr.fx, intr.fy, intr.cx, intr.cy, params, offsets)
         conf[k] = sums.w
         roi_px[k] = int((part > 0).sum())
-    from .posture import mask_at_edge, mask_top
     cam = camera_of(clip)
     world = cam.camera_to_world(kp)
     if masks is None and clip.person is not None:     # true part labels: the true person

@@ -342,11 +342,9 @@ class FallAlarm:
                     start = None
                 if start is None:
                     armed = True
-            if armed and start is None:
-                if dropping:
-                    start, top_ok = k, top is None
-                elif top_drop and not seen[k] and not top_edge[k]:
-                    start, top_ok = k, True
+            if armed and start is None and (dropping or (top_drop and not seen[k]
+                                                         and not top_edge[k])):
+                start, top_ok = k, top is None
             if start is not None and top_drop:
                 top_ok = True
             if start is not None and not top_ok and k - start >= hold:
