@@ -232,23 +232,28 @@ def train_posture(X, y, max_depth=POSTURE_DEPTH, min_leaf=POSTURE_MIN_LEAF, seed
 TOP_PERCENTILE = 98
 #: A frame with fewer person pixels has no mask top.
 TOP_MIN_PIXELS = 20
+#: A frame whose mask keeps less than this fraction of the previous frame's person pixels has
+#: no mask top either: the detection has lost the person, or jumped to something else, and the
+#: few pixels left (a sliver of the body, a piece of furniture) say nothing about its height.
+TOP_KEEP = 0.25
 
 
 def mask_top(depth, mask, intrinsics, camera):
     """(T,) the world height (m) of the top of each frame's person mask: the
     ``TOP_PERCENTILE``-th percentile of the heights of its valid pixels (``mask`` (T, H, W)
     bool, e.g. the chip's person bits; ``depth`` (T, H, W) mm). NaN where the mask has fewer
-    than ``TOP_MIN_PIXELS`` valid pixels. It needs no body-part label, so wrong labels do not
-    move it (:class:`FallAlarm`)."""
+    than ``TOP_MIN_PIXELS`` valid pixels, or less than ``TOP_KEEP`` of the previous frame's.
+    It needs no body-part label, so wrong labels do not move it (:class:`FallAlarm`)."""
     depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
     if depth.shape != mask.shape or depth.ndim != 3:
         raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
     mask = mask & (depth > 0)
     v, u = np.mgrid[0:depth.shape[1], 0:depth.shape[2]]
     out = np.full(len(depth), np.nan)
+    count = mask.sum(axis=(1, 2))
     for k in range(len(depth)):
         m = mask[k]
-        if m.sum() >= TOP_MIN_PIXELS:
+        if count[k] >= TOP_MIN_PIXELS and (k == 0 or count[k] >= TOP_KEEP * count[k - 1]):
             z = camera.camera_to_world(intrinsics.backproject(u[m], v[m], depth[k][m]))[:, 2]
             out[k] = np.percentile(z, TOP_PERCENTILE)
     return out
@@ -295,6 +300,15 @@ class FallAlarm:
       loses most part labels before the key points show the drop, while a person walking out
       of the view leaves a low sliver of mask at the edge.
 
+    It also uses the top twice more, for a detected mask (the chip's), which can lose the
+    person or jump to something else:
+
+    * Both kinds of drop are measured only over the frames since the last frame without a
+      mask top: a person who walks out of the view and a piece of furniture the detection
+      picks up next are not one body that dropped.
+    * A frame the key points do not see well, whose mask top is above ``high_m``, counts as
+      the person seen high: a person whose mask reaches that high is not lying on the floor.
+
     The figures were set on the training split and development renders (docs/keypoints.md 4).
     """
 
@@ -304,6 +318,7 @@ class FallAlarm:
     hold_s: float = 0.8
     low_s: float = 0.5
     top_drop_m: float = 0.4
+    high_m: float = 1.0
 
     def run(self, world, conf, fps, cut=None, top=None, top_edge=None):
         """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
@@ -329,12 +344,16 @@ class FallAlarm:
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))
         fired, start, armed, last_high, top_ok = [], None, True, None, False
+        since = 0                            # the drops' history: frames since the last one without a top
         for k in range(len(h)):
-            past = [a for a in range(max(0, k - win), k) if seen[a]]
+            if top is not None and not has_top[k]:
+                since = k + 1
+            lo = max(since, k - win)
+            past = [a for a in range(lo, k) if seen[a]]
             dropping = bool(seen[k] and past and max(h[a] for a in past) - h[k] >= self.drop_m)
             top_drop = False
             if top is not None and has_top[k]:
-                tops = [top[a] for a in range(max(0, k - win), k) if has_top[a]]
+                tops = [top[a] for a in range(lo, k) if has_top[a]]
                 top_drop = bool(tops) and max(tops) - top[k] >= self.top_drop_m
             if seen[k] and h[k] > self.lying_m:
                 last_high = k
@@ -342,6 +361,8 @@ class FallAlarm:
                     start = None
                 if start is None:
                     armed = True
+            elif top is not None and not seen[k] and has_top[k] and top[k] > self.high_m:
+                last_high = k
             if armed and start is None and (dropping or (top_drop and not seen[k]
                                                          and not top_edge[k])):
                 start, top_ok = k, top is None

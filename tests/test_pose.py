@@ -15,6 +15,8 @@ from sim.pose_eval import _ap, joints_eval
 from sim.posture import (
     FEATURES,
     POSTURES,
+    TOP_KEEP,
+    TOP_MIN_PIXELS,
     UPPER_BODY,
     FallAlarm,
     PostureModel,
@@ -269,6 +271,55 @@ def test_mask_top_is_the_height_of_the_person_masks_top():
     assert row(103) < mask_top(depth, mask, INTR, cam)[0] <= row(102) < 1.2
     with pytest.raises(ValueError, match="same"):
         mask_top(depth, mask[:, 1:], INTR, cam)
+
+
+def test_mask_top_has_no_top_where_the_mask_lost_most_of_its_pixels():
+    """The detection losing the person leaves a sliver of mask, lower than the body it was:
+    the frame that kept less than ``TOP_KEEP`` of the previous frame's pixels has no top; the
+    next frame, compared with the sliver, has one again."""
+    cam = Camera(intrinsics=INTR, height_m=1.2, pitch_deg=0.0)
+    depth = np.full((4, INTR.height, INTR.width), 3000, dtype=np.uint16)
+    mask = np.zeros(depth.shape, dtype=bool)
+    mask[0, 20:60, 30:40] = True                    # 400 pixels
+    mask[1, 50:60, 30:40] = True                    # 100: a quarter, kept
+    mask[2, 57:59, 30:40] = True                    # 20: enough, but under a quarter of 100
+    mask[3, 56:59, 30:38] = True                    # 24: over a quarter of 20
+    top = mask_top(depth, mask, INTR, cam)
+    assert TOP_KEEP == 0.25 and TOP_MIN_PIXELS <= 20
+    assert np.isfinite(top[[0, 1, 3]]).all() and np.isnan(top[2])
+    assert top[0] > top[1] > top[3]
+
+
+def test_fall_alarm_does_not_join_two_masks_across_a_frame_without_one():
+    """A person walks out of the view and, a few frames later, the detection picks up a piece
+    of furniture whose pixels the tree labels as a body lying low (a development clip's false
+    alarm, docs/keypoints.md 4): across the frames without a mask top it is no drop. The
+    same heights with the top seen all the way down are a fall."""
+    upper = np.concatenate([np.full(30, 1.3), np.full(4, 1.3), np.full(40, 0.3)])
+    w, c = _track(upper)
+    c[30:34] = 0                                    # out of view
+    top = upper + 0.15
+    gone = top.copy()
+    gone[30:34] = np.nan
+    assert FallAlarm().run(w, c, 30.0, top=gone, top_edge=_edge(top)) == []
+    assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
+
+
+def test_fall_alarm_counts_a_high_mask_top_as_the_person_seen_high():
+    """A person whose upper body drops 0.5 m while standing (a deep step), after which the key
+    points no longer see them well though the mask stays 1.5 m tall (a development clip's
+    false alarm with the detected mask): not lying, so no alarm. With the mask top low, the
+    same key points are a fall out of sight."""
+    upper = np.concatenate([np.full(30, 1.8), np.linspace(1.8, 1.2, 10), np.full(40, 1.2)])
+    w, c = _track(upper)
+    c[42:] = 0
+    top = np.concatenate([np.full(30, 2.0), np.linspace(2.0, 1.5, 10), np.full(40, 1.5)])
+    assert FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top)) == []
+    assert FallAlarm.high_m == 1.0
+    assert len(FallAlarm(high_m=np.inf).run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
+    low = top.copy()
+    low[42:] = 0.4
+    assert len(FallAlarm().run(w, c, 30.0, top=low, top_edge=_edge(top))) == 1
 
 
 def test_fall_alarm_ignores_a_person_cut_by_the_image_edge():
