@@ -232,28 +232,23 @@ def train_posture(X, y, max_depth=POSTURE_DEPTH, min_leaf=POSTURE_MIN_LEAF, seed
 TOP_PERCENTILE = 98
 #: A frame with fewer person pixels has no mask top.
 TOP_MIN_PIXELS = 20
-#: A frame whose mask keeps less than this fraction of the previous frame's person pixels has
-#: no mask top either: the detection has lost the person, or jumped to something else, and the
-#: few pixels left (a sliver of the body, a piece of furniture) say nothing about its height.
-TOP_KEEP = 0.25
 
 
 def mask_top(depth, mask, intrinsics, camera):
     """(T,) the world height (m) of the top of each frame's person mask: the
     ``TOP_PERCENTILE``-th percentile of the heights of its valid pixels (``mask`` (T, H, W)
     bool, e.g. the chip's person bits; ``depth`` (T, H, W) mm). NaN where the mask has fewer
-    than ``TOP_MIN_PIXELS`` valid pixels, or less than ``TOP_KEEP`` of the previous frame's.
-    It needs no body-part label, so wrong labels do not move it (:class:`FallAlarm`)."""
+    than ``TOP_MIN_PIXELS`` valid pixels. It needs no body-part label, so wrong labels do not
+    move it (:class:`FallAlarm`)."""
     depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
     if depth.shape != mask.shape or depth.ndim != 3:
         raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
     mask = mask & (depth > 0)
     v, u = np.mgrid[0:depth.shape[1], 0:depth.shape[2]]
     out = np.full(len(depth), np.nan)
-    count = mask.sum(axis=(1, 2))
     for k in range(len(depth)):
         m = mask[k]
-        if count[k] >= TOP_MIN_PIXELS and (k == 0 or count[k] >= TOP_KEEP * count[k - 1]):
+        if m.sum() >= TOP_MIN_PIXELS:
             z = camera.camera_to_world(intrinsics.backproject(u[m], v[m], depth[k][m]))[:, 2]
             out[k] = np.percentile(z, TOP_PERCENTILE)
     return out
@@ -344,7 +339,7 @@ class FallAlarm:
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))
         fired, start, armed, last_high, top_ok = [], None, True, None, False
-        since = 0                            # the drops' history: frames since the last one without a top
+        since = 0                # drops are measured from here: after the last frame without a top
         for k in range(len(h)):
             if top is not None and not has_top[k]:
                 since = k + 1

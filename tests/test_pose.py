@@ -15,8 +15,6 @@ from sim.pose_eval import _ap, joints_eval
 from sim.posture import (
     FEATURES,
     POSTURES,
-    TOP_KEEP,
-    TOP_MIN_PIXELS,
     UPPER_BODY,
     FallAlarm,
     PostureModel,
@@ -271,23 +269,6 @@ def test_mask_top_is_the_height_of_the_person_masks_top():
     assert row(103) < mask_top(depth, mask, INTR, cam)[0] <= row(102) < 1.2
     with pytest.raises(ValueError, match="same"):
         mask_top(depth, mask[:, 1:], INTR, cam)
-
-
-def test_mask_top_has_no_top_where_the_mask_lost_most_of_its_pixels():
-    """The detection losing the person leaves a sliver of mask, lower than the body it was:
-    the frame that kept less than ``TOP_KEEP`` of the previous frame's pixels has no top; the
-    next frame, compared with the sliver, has one again."""
-    cam = Camera(intrinsics=INTR, height_m=1.2, pitch_deg=0.0)
-    depth = np.full((4, INTR.height, INTR.width), 3000, dtype=np.uint16)
-    mask = np.zeros(depth.shape, dtype=bool)
-    mask[0, 20:60, 30:40] = True                    # 400 pixels
-    mask[1, 50:60, 30:40] = True                    # 100: a quarter, kept
-    mask[2, 57:59, 30:40] = True                    # 20: enough, but under a quarter of 100
-    mask[3, 56:59, 30:38] = True                    # 24: over a quarter of 20
-    top = mask_top(depth, mask, INTR, cam)
-    assert TOP_KEEP == 0.25 and TOP_MIN_PIXELS <= 20
-    assert np.isfinite(top[[0, 1, 3]]).all() and np.isnan(top[2])
-    assert top[0] > top[1] > top[3]
 
 
 def test_fall_alarm_does_not_join_two_masks_across_a_frame_without_one():
