@@ -298,9 +298,10 @@ class FallAlarm:
     It also uses the top twice more, for a detected mask (the chip's), which can lose the
     person or jump to something else:
 
-    * Both kinds of drop are measured only over the frames since the last frame without a
-      mask top: a person who walks out of the view and a piece of furniture the detection
-      picks up next are not one body that dropped.
+    * A drop starts only from the frames since the last frame without a mask top: a person
+      who walks out of the view and a piece of furniture the detection picks up next are not
+      one body that dropped. A drop under way goes on across such a frame (the detected mask
+      can flicker in the frames of a fast fall).
     * A frame the key points do not see well, whose mask top is above ``high_m``, counts as
       the person seen high: a person whose mask reaches that high is not lying on the floor.
 
@@ -344,15 +345,19 @@ class FallAlarm:
             if top is not None and not has_top[k]:
                 since = k + 1
             lo = max(since, k - win)
-            past = [a for a in range(lo, k) if seen[a]]
-            dropping = bool(seen[k] and past and max(h[a] for a in past) - h[k] >= self.drop_m)
+            high = [h[a] for a in range(max(0, k - win), k) if seen[a]]
+            # still dropping (keeps a drop under way, across a frame without a top) ...
+            still = bool(seen[k] and high and max(high) - h[k] >= self.drop_m)
+            # ... and dropping since the last frame without a top (starts a drop)
+            high = [h[a] for a in range(lo, k) if seen[a]]
+            dropping = bool(seen[k] and high and max(high) - h[k] >= self.drop_m)
             top_drop = False
             if top is not None and has_top[k]:
                 tops = [top[a] for a in range(lo, k) if has_top[a]]
                 top_drop = bool(tops) and max(tops) - top[k] >= self.top_drop_m
             if seen[k] and h[k] > self.lying_m:
                 last_high = k
-                if not dropping:
+                if not still:
                     start = None
                 if start is None:
                     armed = True

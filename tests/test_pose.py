@@ -286,6 +286,20 @@ def test_fall_alarm_does_not_join_two_masks_across_a_frame_without_one():
     assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
 
 
+def test_fall_alarm_keeps_a_drop_under_way_across_a_frame_without_a_mask_top():
+    """The detected mask can flicker in the frames of a fast fall (a fresh render's clip with
+    the detected mask, docs/keypoints.md 4): one frame without a top must not cancel the drop
+    that started before it, though no drop can start across it."""
+    upper = _ramp(1.3, 0.2, 0.5)
+    w, c = _track(upper)
+    top = upper + 0.2
+    flicker = top.copy()
+    flicker[30 + 8] = np.nan                        # after the drop's start, above lying_m after
+    assert upper[30 + 9] > FallAlarm.lying_m
+    assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
+    assert len(FallAlarm().run(w, c, 30.0, top=flicker, top_edge=_edge(top))) == 1
+
+
 def test_fall_alarm_counts_a_high_mask_top_as_the_person_seen_high():
     """A person whose upper body drops 0.5 m while standing (a deep step), after which the key
     points no longer see them well though the mask stays 1.5 m tall (a development clip's
