@@ -298,10 +298,12 @@ class FallAlarm:
     It also uses the top twice more, for a detected mask (the chip's), which can lose the
     person or jump to something else:
 
-    * A drop starts only from the frames since the last frame without a mask top: a person
-      who walks out of the view and a piece of furniture the detection picks up next are not
-      one body that dropped. A drop under way goes on across such a frame (the detected mask
-      can flicker in the frames of a fast fall).
+    * Both kinds of drop, and the top drop that confirms a key-point one, are measured only
+      over the frames since the last frame without a mask top: a person who walks out of the
+      view and a piece of furniture the detection picks up next are not one body that
+      dropped. Such a frame does not cancel a drop under way, though: the test that the drop
+      goes on looks over the whole ``window_s`` (the detected mask can flicker in the frames
+      of a fast fall).
     * A frame the key points do not see well, whose mask top is above ``high_m``, counts as
       the person seen high: a person whose mask reaches that high is not lying on the floor.
 
@@ -340,17 +342,18 @@ class FallAlarm:
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))
         fired, start, armed, last_high, top_ok = [], None, True, None, False
-        since = 0                # drops are measured from here: after the last frame without a top
+        def drop_from(k, first):
+            # the well-seen frame ``k``'s upper body is drop_m below a well-seen one from ``first``
+            prev = [h[a] for a in range(first, k) if seen[a]]
+            return bool(seen[k] and prev and max(prev) - h[k] >= self.drop_m)
+
+        since = 0                # drops start from here: after the last frame without a top
         for k in range(len(h)):
             if top is not None and not has_top[k]:
                 since = k + 1
             lo = max(since, k - win)
-            high = [h[a] for a in range(max(0, k - win), k) if seen[a]]
-            # still dropping (keeps a drop under way, across a frame without a top) ...
-            still = bool(seen[k] and high and max(high) - h[k] >= self.drop_m)
-            # ... and dropping since the last frame without a top (starts a drop)
-            high = [h[a] for a in range(lo, k) if seen[a]]
-            dropping = bool(seen[k] and high and max(high) - h[k] >= self.drop_m)
+            still = drop_from(k, max(0, k - win))       # keeps a drop under way across a gap
+            dropping = still if lo == max(0, k - win) else drop_from(k, lo)
             top_drop = False
             if top is not None and has_top[k]:
                 tops = [top[a] for a in range(lo, k) if has_top[a]]
