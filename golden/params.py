@@ -197,7 +197,10 @@ class DetectParams:
     time, ``golden.select.area_bounds`` (``fxfy``: the focal lengths' product, pixels^2).
     Segments are numbered in raster order of their first pixel; past ``max_segments - 1`` of
     them a frame has ``overflow`` set and the rest are never the person (reported as segment
-    ``no_segment``).
+    ``no_segment``). The default 992 (= 1024 - 32) leaves room in a 10-bit code for the 33
+    firing times of the pixels without a number (``code_bits``): the hardware's per-pixel
+    cells are then 18 bits, two block RAMs a bank instead of three (no frame of the paper
+    preset's training split has more than 831 segments).
     """
 
     q: int = 4
@@ -216,7 +219,7 @@ class DetectParams:
     max_area_cm2: int = 12000
     fxfy: int = 50860
     cbits: int = 8
-    max_segments: int = 1024
+    max_segments: int = 992
     floor: tuple = ()
     rule: str = "pixel"
     ref_every: int = 6
@@ -276,9 +279,8 @@ class DetectParams:
             raise ValueError(f"tall_mm must be in 0..9999 (0: off), not {self.tall_mm}")
         if self.fxfy < 1:
             raise ValueError(f"fxfy must be >= 1, not {self.fxfy}")
-        if self.max_segments not in (256, 512, 1024, 2048, 4096):
-            raise ValueError(f"max_segments must be 256, 512, 1024, 2048 or 4096, not "
-                             f"{self.max_segments}")
+        if not 16 <= self.max_segments <= 4096:
+            raise ValueError(f"max_segments must be in 16..4096, not {self.max_segments}")
 
     @property
     def qmax(self):
@@ -292,6 +294,13 @@ class DetectParams:
     @property
     def id_bits(self):
         return (self.max_segments - 1).bit_length()
+
+    def code_bits(self, never):
+        """Bits of the selection hardware's per-pixel code: segment numbers ``0 ..
+        max_segments - 2``, then ``max_segments - 1 + T`` for a pixel without a number (firing
+        time ``T``, ``never`` if it did not fire), so the firing time need not be stored per
+        pixel. 10 bits for the default 992 segments and 32 ramp steps."""
+        return (self.max_segments - 1 + never).bit_length()
 
     def replace(self, **kw):
         d = {f.name: getattr(self, f.name) for f in fields(self)}

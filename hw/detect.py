@@ -429,13 +429,19 @@ class Select(wiring.Component):
         P = p.pixels
         ib = dp.id_bits
         NONE = dp.max_segments - 1
+        # A cell's code: the segment's number (0 .. NONE - 1), or NONE + T for a pixel without
+        # one (T its firing time: never for a pixel that did not fire, the segment's for one past
+        # the numbers); a numbered segment's firing time is in its table entry, so the cell needs
+        # no firing time of its own (18 bits at the defaults: two block RAMs a bank, not three)
+        cw = dp.code_bits(p.never)
         cb = max(1, P.bit_length())
         cm = dp.cmax
         efields = {"size": cb, "kept": cb, "hit": dp.cbits, "gone": dp.cbits}
         if dp.tall:
             efields["tall"] = 1       # a pixel of the segment is tall_mm above the floor
+        efields["t"] = p.t_bits       # the segment's firing time (every pixel of it has the same)
         entry = data.StructLayout(efields)
-        cell = data.StructLayout({"cid": ib, "t": p.t_bits, "s": 8})
+        cell = data.StructLayout({"cid": cw, "s": 8})
         lo_tab, hi_tab = area_bounds(p, dp)
 
         # E map and person mask: banked with registered bank outputs (a plain memory's block-RAM
@@ -513,7 +519,7 @@ class Select(wiring.Component):
         # its segment's) are made at S2 and registered: the number goes from registers through
         # one multiplexer to the table's read address.
         hist = [(Signal(name=f"h{k}_v"), Signal(p.seg_bits, name=f"h{k}_idx"),
-                 Signal(ib, name=f"h{k}_cid")) for k in range(4)]
+                 Signal(cw, name=f"h{k}_cid")) for k in range(4)]
         s2 = stage[2]
         root3, none3 = Signal(), Signal()
         hit3 = [Signal(name=f"h{k}_hit") for k in range(4)]
@@ -521,24 +527,27 @@ class Select(wiring.Component):
                      hit3[0].eq(s3["v"] & root3 & (s3["i"] == s2["seg"]))]
         m.d.sync += [hit3[k].eq(hist[k - 1][0] & (hist[k - 1][1] == s2["seg"]))
                      for k in range(1, 4)]
-        new_id = Mux(next_id < NONE, next_id, NONE)
-        looked = Signal(ib)
+        code_t = Signal(cw)                  # the code of a pixel without a number
+        m.d.comb += code_t.eq(NONE + s3["t"])
+        numbered = next_id < NONE
+        new_id = Mux(numbered, next_id, code_t)
+        looked = Signal(cw)
         m.d.comb += looked.eq(cell(cells.r_data).cid)
         for hit, (_, _, hcid) in reversed(list(zip(hit3, hist))):   # the newest match wins
             with m.If(hit):
                 m.d.comb += looked.eq(hcid)
-        cid3 = Signal(ib)
+        cid3 = Signal(cw)
         m.d.comb += cid3.eq(Mux(root3, new_id, looked))
         m.d.sync += [hist[0][0].eq(s3["v"] & root3), hist[0][1].eq(s3["i"]),
                      hist[0][2].eq(new_id)]
         m.d.sync += [hist[k][n].eq(hist[k - 1][n]) for k in range(1, 4) for n in range(3)]
-        upd3 = s3["v"] & ~none3 & (cid3 != NONE)
+        upd3 = s3["v"] & ~none3 & (cid3 < NONE)
         m.d.comb += [
             cells.w_addr.eq(s3["i"]),
-            cells.w_data.eq(Cat(Mux(none3, NONE, cid3), s3["t"], s3["s"])),
+            cells.w_data.eq(Cat(Mux(none3, code_t, cid3), s3["s"])),
             cells.w_en.eq(s3["v"]),
             r_wr.addr.eq(new_id), r_wr.data.eq(s3["i"]),
-            r_wr.en.eq(s3["v"] & root3 & (new_id != NONE)),
+            r_wr.en.eq(s3["v"] & root3 & numbered),
         ]
         with m.If(s3["v"] & root3 & (next_id != dp.max_segments)):
             m.d.sync += next_id.eq(next_id + 1)
@@ -554,6 +563,9 @@ class Select(wiring.Component):
         gone4 = Signal()
         pm4 = Signal()
         en3 = ebuf.r_data
+        t4 = Signal(p.t_bits)
+        t5 = Signal(p.t_bits)
+        m.d.sync += [t4.eq(s3["t"]), t5.eq(t4)]
         m.d.sync += [v4.eq(s3["v"]), upd4.eq(upd3), root4.eq(root3), cid4.eq(cid3),
                      near4.eq(en3[0]), gone4.eq(en3[1]), pm4.eq(mask.r_data & have_prev)]
         tall4 = Signal()
@@ -588,12 +600,13 @@ class Select(wiring.Component):
 
         with m.If(root5):
             m.d.comb += [new.size.eq(1), new.kept.eq(pm5), new.hit.eq(near5),
-                         new.gone.eq(gone5)]
+                         new.gone.eq(gone5), new.t.eq(t5)]
             if dp.tall:
                 m.d.comb += new.tall.eq(tall5)
         with m.Else():
             m.d.comb += [new.size.eq(old.size + 1), new.kept.eq(old.kept + pm5),
-                         new.hit.eq(sat(old.hit, near5)), new.gone.eq(sat(old.gone, gone5))]
+                         new.hit.eq(sat(old.hit, near5)), new.gone.eq(sat(old.gone, gone5)),
+                         new.t.eq(old.t)]
             if dp.tall:
                 m.d.comb += new.tall.eq(old.tall | tall5)
         m.d.comb += [t_wr.addr.eq(cid5), t_wr.data.eq(new), t_wr.en.eq(upd5)]
@@ -633,8 +646,8 @@ class Select(wiring.Component):
         e4_s = Signal(8)
         e4_none = Signal()
         with m.If(eadv):
-            m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.t), e4_s.eq(c3.s),
-                         e4_none.eq(c3.cid == NONE)]
+            m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.cid - NONE),
+                         e4_s.eq(c3.s), e4_none.eq(c3.cid >= NONE)]
         # E5: the entry and the canonical id registered (the block RAMs' clock-to-output stays
         # off the decision's compare chains)
         e5_v = Signal()
@@ -648,8 +661,9 @@ class Select(wiring.Component):
             m.d.sync += [e5_v.eq(e4_v), e5_i.eq(e4_i), e5_t.eq(e4_t), e5_s.eq(e4_s),
                          e5_none.eq(e4_none),
                          e5_root.eq(r_rd.data), got.eq(t_rd.data)]
-        lo = Array([Const(v, cb + 1) for v in lo_tab])[e5_t]
-        hi = Array([Const(v, 17) for v in hi_tab])[e5_t]
+        # a numbered segment's firing time from its entry (the tables matter only for those)
+        lo = Array([Const(v, cb + 1) for v in lo_tab])[got.t]
+        hi = Array([Const(v, 17) for v in hi_tab])[got.t]
         seed = (got.hit >= dp.min_overlap) & (got.size >= lo) & (got.size <= hi)
         if dp.seed_net:
             seed = seed & (got.hit > got.gone)
@@ -669,7 +683,7 @@ class Select(wiring.Component):
         with m.If(eadv):
             m.d.sync += [
                 out_valid.eq(e5_v),
-                out.t.eq(e5_t), out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
+                out.t.eq(Mux(e5_none, e5_t, got.t)), out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
                 out.person.eq(person5), out.s.eq(e5_s),
                 out.first.eq(e5_i == 0), out.last.eq(e5_i == P - 1),
             ]

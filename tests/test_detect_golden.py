@@ -42,7 +42,9 @@ def test_detect_params_reject_bad_values():
     with pytest.raises(ValueError):
         DetectParams(thr=DETECT_DEFAULT.qmax)
     with pytest.raises(ValueError):
-        DetectParams(max_segments=1000)
+        DetectParams(max_segments=8)
+    with pytest.raises(ValueError):
+        DetectParams(max_segments=5000)
     with pytest.raises(TypeError):
         DetectParams(floor=(1, -2))
     with pytest.raises(TypeError):
@@ -415,3 +417,12 @@ def test_floor_gate_separates_feet_from_the_floor():
     on = detect_clip(frames, SMALL, LOOSE.replace(floor=rows))
     assert not (on[5].mask & floor).any()
     assert on[5].mask[2:9].sum() >= 0.9 * 5 * 7
+
+
+def test_selection_cell_code_fits_ten_bits_at_the_defaults():
+    """The hardware's per-pixel code (segment number, or a firing time for a pixel without
+    one) is 10 bits at the defaults, so a cell with the stimulus is 18 bits: two block RAMs a
+    bank (docs/chip.md 6). 1024 segments would need 11."""
+    assert DETECT_DEFAULT.code_bits(DEFAULT.never) == 10
+    assert DETECT_DEFAULT.replace(max_segments=1024).code_bits(DEFAULT.never) == 11
+    assert DETECT_DEFAULT.replace(max_segments=256).code_bits(DEFAULT.never) == 9
