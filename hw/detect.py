@@ -683,7 +683,8 @@ class Select(wiring.Component):
         with m.If(eadv):
             m.d.sync += [
                 out_valid.eq(e5_v),
-                out.t.eq(Mux(e5_none, e5_t, got.t)), out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
+                out.t.eq(Mux(e5_none, e5_t, got.t)),
+                out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
                 out.person.eq(person5), out.s.eq(e5_s),
                 out.first.eq(e5_i == 0), out.last.eq(e5_i == P - 1),
             ]
