@@ -37,8 +37,13 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: target: ``pcnnpose synth --top top --freq 81 --seeds 3 --tmg-ripup``). At 84 MHz seed 2
 #: diverged and seeds 1 and 3 were stopped at 19 min (every wire legal, 38-44 paths failing).
 #: The 83.15 above was the previous netlist's (the same logic, other ROM contents).
+#: Session 21: the selection's per-pixel cells without the firing time (18 bits, two block RAMs
+#: a bank: 207 -> 194 block RAMs), netlist ``top-LFE5U-85F-4030d808b25a318f``, the one that
+#: ships: **82.95 MHz** (seed 5 at an 83 MHz target: ``pcnnpose synth --top top --freq 83
+#: --seeds 5 --tmg-ripup``; the same placement at 81 MHz 81.45, seed 6 at 81 80.71; seeds 3
+#: and 4 at 82 still routing when stopped).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 80.95}
+                     ("top", 2): 75.82, ("top", 4): 82.95}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
