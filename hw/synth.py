@@ -40,8 +40,8 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: Session 21: the selection's per-pixel cells without the firing time (18 bits, two block RAMs
 #: a bank: 207 -> 194 block RAMs), netlist ``top-LFE5U-85F-4030d808b25a318f``, the one that
 #: ships: **82.95 MHz** (seed 5 at an 83 MHz target: ``pcnnpose synth --top top --freq 83
-#: --seeds 5 --tmg-ripup``; the same placement at 81 MHz 81.45, seed 6 at 81 80.71; seeds 3
-#: and 4 at 82 still routing when stopped).
+#: --seeds 5 --tmg-ripup``; the same placement at 81 MHz 81.45, at 84 77.56; seed 6 at 81
+#: 80.71; seed 3 at 82 and seeds 7 and 8 at 83 still routing at their timeouts).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 82.95}
 
