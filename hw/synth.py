@@ -41,7 +41,7 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: a bank: 207 -> 194 block RAMs), netlist ``top-LFE5U-85F-4030d808b25a318f``, the one that
 #: ships: **82.95 MHz** (seed 5 at an 83 MHz target: ``pcnnpose synth --top top --freq 83
 #: --seeds 5 --tmg-ripup``; the same placement at 81 MHz 81.45, at 84 77.56; seed 6 at 81
-#: 80.71; seed 3 at 82 and seeds 7 and 8 at 83 still routing at their timeouts).
+#: 80.71; seed 10 at 83 81.68; seed 3 at 82 and seeds 7-9 at 83 did not finish).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 82.95}
 
