@@ -50,3 +50,16 @@ def test_inventory_lists_the_frame_store_and_sums_in_the_cli(tmp_path, capsys):
     j = json.loads(out.read_text())
     assert j["dp16kd"] == sum(r["dp16kd"] for r in j["memories"]) > 0
     assert "DP16KD of the LFE5U-85F's 208" in capsys.readouterr().out
+
+
+def test_selection_cells_take_two_block_rams_a_bank_at_full_size():
+    """The selection's per-pixel cells hold the 10-bit code and the stimulus, no firing time:
+    18 bits, two block RAMs per 2048-pixel bank (docs/chip.md 6). A cell that carried the
+    firing time again would be 24 bits, three a bank."""
+    from golden.params import DEFAULT
+    from hw.synth import memory_inventory
+    from hw.tops import make_top
+    rows = memory_inventory(make_top("detect", DEFAULT))
+    cells = [r for r in rows if ".select.cells." in r["path"]]
+    assert len(cells) == 13 and all(r["width"] == 18 for r in cells)
+    assert sum(r["dp16kd"] for r in cells) == 12 * 2 + 1
