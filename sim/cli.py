@@ -7,6 +7,7 @@ stderr).
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 __all__ = ["main"]
@@ -100,6 +101,8 @@ def nominal_detect_params(params):
 
 
 def cmd_sim(args):
+    import numpy as np
+
     from golden.params import DETECT_DEFAULT
     from golden.pcnn import FrameError
 
@@ -171,11 +174,12 @@ def cmd_sim(args):
             if top == "top":
                 row.append(parts_rgb(f.hw["part"]))
                 n = rep.frames.index(f)
-                row.append(skeleton_over(frames[f.index], pose["uv"][n], pose["present"][n],
+                row.append(skeleton_over(frames[f.index], pose["joints_uv"][n],
+                                         np.isfinite(pose["joints"][n][:, 0]),
                                          pose["posture"][n]))
             save_row(row, out / f"frame{f.index:03d}_{top}.png")
         what = "depth | segments" + (" | person mask" if top != "pcnn" else "") + (
-            " | body parts | key points and posture" if top == "top" else "")
+            " | body parts | joints and posture" if top == "top" else "")
         print(f"images: {out}/frameNNN_{top}.png ({what})")
     return 0 if rep.mismatches == 0 else 1
 
@@ -188,11 +192,13 @@ def _sim_pose(rep, clip, params, frames):
     from golden.tree import PART_NAMES
 
     from .camera import Intrinsics
+    from .joints import JointModel, JointModelError
     from .pose_eval import camera_of, stream_pose, sums_of_summary
     from .posture import PostureModel, PostureModelError, mask_at_edge, mask_top
     try:
         pm = PostureModel.load()
-    except PostureModelError as e:
+        jm = JointModel.load()
+    except (PostureModelError, JointModelError) as e:
         raise UsageError(str(e)) from None
     if clip is not None:
         intr, cam, fps = clip.intrinsics, camera_of(clip), float(clip.meta.get("fps", 30.0))
@@ -204,26 +210,31 @@ def _sim_pose(rep, clip, params, frames):
     depth = np.stack([frames[f.index] for f in rep.frames])
     person = np.stack([f.hw["person"].astype(bool) for f in rep.frames])
     pose = stream_pose(sums, intr, cam, fps, params, pm, top=mask_top(depth, person, intr, cam),
-                       top_edge=mask_at_edge(person, depth))
+                       top_edge=mask_at_edge(person, depth), jmodel=jm)
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
-    print("key points (camera x, y, z in m, from the hardware's key-point sums) and posture:")
+    print("joints (camera x, y, z in m: the joint model on the hardware's key-point sums), "
+          "posture (from the key points), key points present:")
     print(f"{'frame':>5}  {'posture':<12} " + " ".join(f"{n:>17}" for n in show)
           + "  parts")
     frames_json = []
+    def point(p):
+        return None if not np.isfinite(p).all() else [round(float(v), 4) for v in p]
+
     for n, f in enumerate(rep.frames):
-        kp = pose["kp"][n]
+        kp, jt = pose["kp"][n], pose["joints"][n]
         cells = []
         for name in show:
             j = PART_NAMES.index(name)
-            cells.append(f"{'-':>17}" if not pose["present"][n][j] else
-                         "{:>5.2f} {:>5.2f} {:>5.2f}".format(*kp[j]))
+            cells.append(f"{'-':>17}" if not np.isfinite(jt[j]).all() else
+                         "{:>5.2f} {:>5.2f} {:>5.2f}".format(*jt[j]))
         print(f"{f.index:>5}  {pose['posture'][n]:<12} " + " ".join(cells)
               + f"  {int(pose['present'][n].sum()):>5}")
         frames_json.append({"frame": f.index, "posture": pose["posture"][n],
-                            "keypoints_m": {name: (None if not pose["present"][n][j] else
-                                                   [round(float(v), 4) for v in kp[j]])
-                                            for j, name in enumerate(PART_NAMES)}})
+                            "keypoints_m": {name: point(kp[j])
+                                            for j, name in enumerate(PART_NAMES)},
+                            "joints_m": {name: point(jt[j])
+                                         for j, name in enumerate(PART_NAMES)}})
     alarms = [rep.frames[k].index for k in pose["alarms"]]
     print("fall alarm: " + (f"fired at frame(s) {alarms}" if alarms else "none"))
     pose["json"] = {"frames": frames_json, "fall_alarm_frames": alarms}
@@ -457,6 +468,45 @@ def _train_posture(args):
     return 0
 
 
+def _train_joints(args):
+    from .joints import HIDDEN, LAG, train_joints
+    from .pose_eval import clip_poses
+    try:
+        hidden = HIDDEN if args.hidden is None else tuple(int(v) for v in args.hidden.split(","))
+    except ValueError:
+        raise UsageError(f"--hidden {args.hidden!r}: give widths like 256,128") from None
+    lag = LAG if args.lag is None else args.lag
+    if not hidden or min(hidden) < 1 or lag < 0:
+        raise UsageError("--hidden widths must be >= 1 and --lag >= 0")
+    from .dataset import clip_header
+    from .evaluate import ClipSet
+    from .joints import motion_of, test_motions
+    model = _parts_model(args.model)
+    held = set(test_motions(args.data))
+    every = _training_clips(args.data)
+    motion = {p: motion_of(clip_header(p)[0]) for p in every.paths}
+    clips = ClipSet([p for p in every.paths if motion[p] not in held])
+    if not len(clips):
+        raise UsageError("no training clip left once the test splits' motions are held out")
+    print(f"train joints: {len(clips)} training clip(s); {len(every) - len(clips)} more "
+          f"perform a mocap motion of a test split ({', '.join(sorted(held)) or 'none'}) "
+          "and are left out")
+    t = time.time()
+    items = clip_poses(clips, model, progress=True)
+    jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed)
+    jm.training.update({"data": [str(d) for d in args.data], "clips": len(clips),
+                        "parts_model": str(args.model or "shipped"),
+                        "held_out_motions": sorted(held),
+                        "motions": sorted({motion[p] for p in clips.paths}),
+                        "seconds": round(time.time() - t, 1)})
+    path = jm.save(args.out)
+    print(f"wrote {path}: joint model {'x'.join(map(str, hidden))}, lag {lag}, from "
+          f"{jm.training['frames']} frames of {len(clips)} training clip(s), "
+          f"{jm.training['iterations']} epochs, {jm.training['seconds']} s")
+    _write_json(args.json, {"model": str(path), "training": jm.training})
+    return 0
+
+
 def _parts_model(path):
     from golden.tree import Model, ModelError
     try:
@@ -473,6 +523,8 @@ def cmd_train(args):
     from .parts_eval import part_frames, train_model
     if args.task == "posture":
         return _train_posture(args)
+    if args.task == "joints":
+        return _train_joints(args)
     if not 1 <= args.layers <= MAX_LAYERS:
         raise UsageError(f"--layers must be 1..{MAX_LAYERS}, not {args.layers}")
     if args.per_frame < 1:
@@ -581,10 +633,16 @@ def _eval_pose(args, tasks):
     """``--task joints`` / ``posture``: key points of every frame of the clips (lead-in too:
     the fall alarm needs it), scored on the scored frames."""
     from .evaluate import clip_paths
-    from .pose_eval import clip_poses, joints_eval, posture_eval
+    from .joints import JointModel, JointModelError
+    from .pose_eval import clip_poses, joints_eval, posture_eval, with_joints
     from .posture import PostureModel, PostureModelError
     model = _parts_model(args.model)
-    pmodel = None
+    pmodel = jmodel = None
+    if "joints" in tasks:
+        try:
+            jmodel = JointModel.load(args.joint_model)
+        except JointModelError as e:
+            raise UsageError(str(e)) from None
     if "posture" in tasks:
         try:
             pmodel = PostureModel.load(args.posture_model)
@@ -600,13 +658,27 @@ def _eval_pose(args, tasks):
               "labels": args.labels,
               "model": str(args.model or "shipped")}
     if "joints" in tasks:
-        r = joints_eval(items)
-        out["joints"] = {"task": "joints", **r, **common}
-        print(f"joints: mAP@10cm {r['map_10cm']} (fraction within 10 cm {r['accuracy_10cm']}), "
-              f"mean error {r['mean_error_m']} m over {r['visible_joints']} visible joints "
-              f"of {r['frames']} frames (coverage {r['coverage']})")
+        with_joints(items, jmodel)
+        r = joints_eval(items, "joints")
+        k = joints_eval(items, "kp")
+        out["joints"] = {"task": "joints", **r, **common,
+                         "joint_model": str(args.joint_model or "shipped"),
+                         "key_points": {f: k[f] for f in (
+                             "map_10cm", "accuracy_10cm", "mean_error_m", "coverage",
+                             "per_joint", "per_joint_map")},
+                         "by_motion": _joints_by_motion(items, jmodel)}
+        for what, f in (("joints", r), ("key points", k)):
+            print(f"{what}: mAP@10cm {f['map_10cm']} (fraction within 10 cm "
+                  f"{f['accuracy_10cm']}), mean error {f['mean_error_m']} m over "
+                  f"{f['visible_joints']} visible joints of {f['frames']} frames (coverage "
+                  f"{f['coverage']})")
         for name, e in r["per_joint"].items():
-            print(f"  {name:>10}: {e} m, AP {r['per_joint_map'][name]}")
+            print(f"  {name:>10}: {e} m, AP {r['per_joint_map'][name]} (key point "
+                  f"{k['per_joint'][name]} m, AP {k['per_joint_map'][name]})")
+        for group, g in out["joints"]["by_motion"].items():
+            print(f"  {group}: {g['clips']} clip(s), joints mAP@10cm {g['map_10cm']}, mean "
+                  f"error {g['mean_error_m']} m (key points {g['key_points_map_10cm']}, "
+                  f"{g['key_points_mean_error_m']} m)")
     if "posture" in tasks:
         r = posture_eval(items, pmodel)
         out["posture"] = {"task": "posture", **r, **common,
@@ -619,6 +691,30 @@ def _eval_pose(args, tasks):
               f"in {f['non_fall_hours']} h of other clips ({f['false_alarms_per_hour']} per h)")
         for name, a in r["per_class"].items():
             print(f"  {name:>12}: {a}")
+    return out
+
+
+def _joints_by_motion(items, jmodel):
+    """The joints figures by the motion the clips perform: ``procedural`` (the renderer's own,
+    new parameters in every clip), ``mocap_unseen`` (a BVH motion the joint model was not
+    trained on), ``unseen_motions`` (those two together), ``mocap_seen`` (one it was, by
+    another body in another scene: a pose prior may remember it), ``other``."""
+    from .pose_eval import joints_eval
+    trained = set(jmodel.training.get("motions", ()))
+    groups = {}
+    for clip, pose in items:
+        m = clip.motion
+        g = m if m in ("procedural", "other") else (
+            "mocap_seen" if m in trained else "mocap_unseen")
+        groups.setdefault(g, []).append((clip, pose))
+    groups["unseen_motions"] = groups.get("procedural", []) + groups.get("mocap_unseen", [])
+    out = {}
+    for g in ("procedural", "mocap_unseen", "unseen_motions", "mocap_seen", "other"):
+        if groups.get(g):
+            r, k = joints_eval(groups[g], "joints"), joints_eval(groups[g], "kp")
+            out[g] = {"clips": len(groups[g]), "frames": r["frames"],
+                      **{f: r[f] for f in ("map_10cm", "accuracy_10cm", "mean_error_m")},
+                      **{f"key_points_{f}": k[f] for f in ("map_10cm", "mean_error_m")}}
     return out
 
 
@@ -794,6 +890,10 @@ def build_parser():
     p.add_argument("--posture-model", default=None, help="posture: the posture tree "
                    "(pcnnpose train --task posture; default: the shipped "
                    "golden/models/posture.json)")
+    p.add_argument("--joint-model", default=None, help="joints: the joint model that turns "
+                   "the key points into joints (pcnnpose train --task joints; default: the "
+                   "shipped golden/models/joints.npz); the JSON's key_points field scores the "
+                   "key points themselves")
     p.add_argument("--baseline", action="store_true", help="parts: also train and score the "
                    "Shotton-style forest (golden/forest.py) on the same pixels")
     p.add_argument("--plots", default=None, help="parts: write Fig. 7 and Fig. 8 (PNG) here "
@@ -804,14 +904,15 @@ def build_parser():
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("train", help="train the body-part tree on a rendered dataset's "
-                       "training split")
+    p = sub.add_parser("train", help="train the body-part tree (or the posture tree, or the "
+                       "joint model) on a rendered dataset's training split")
     p.add_argument("--data", required=True, nargs="+", metavar="DIR", help="folder(s) of "
                    "clips (pcnnpose render --preset paper); their training splits are used")
-    p.add_argument("--out", required=True, help="model file to write (JSON)")
-    p.add_argument("--task", choices=["parts", "posture"], default="parts", help="parts: the "
-                   "body-part tree (default); posture: the posture tree on the key points of "
-                   "the body-part model --model")
+    p.add_argument("--out", required=True, help="model file to write (JSON; joints: NPZ)")
+    p.add_argument("--task", choices=["parts", "posture", "joints"], default="parts",
+                   help="parts: the body-part tree (default); posture: the posture tree on the "
+                   "key points of the body-part model --model; joints: the joint model "
+                   "(sim/joints.py) on the same key points")
     p.add_argument("--model", default=None, help="posture: the body-part model whose key "
                    "points it learns from (default: the shipped one)")
     p.add_argument("--layers", type=int, default=6, help="tree layers, 1..6 (default 6)")
@@ -822,6 +923,10 @@ def build_parser():
                    f"(default {POSTURE_DEPTH})")
     p.add_argument("--min-leaf", type=int, default=POSTURE_MIN_LEAF, help="posture: frames "
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
+    p.add_argument("--hidden", default=None, metavar="N,N", help="joints: hidden layer "
+                   "widths (default 512,256)")
+    p.add_argument("--lag", type=int, default=None, help="joints: also feed the change "
+                   "since this many frames back (default 0: none)")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_train)
 

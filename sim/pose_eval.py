@@ -29,7 +29,7 @@ from golden.tree import N_PARTS, PART_NAMES, Model, classify
 
 __all__ = ["VISIBLE_PIXELS", "HIT_M", "ClipPose", "ClipTruth", "clip_pose", "clip_poses",
            "camera_of", "visible", "person_seen",
-           "joints_eval", "surface_offsets", "posture_data", "posture_eval"]
+           "joints_eval", "with_joints", "surface_offsets", "posture_data", "posture_eval"]
 
 VISIBLE_PIXELS = 10
 HIT_M = 0.10
@@ -43,7 +43,9 @@ class ClipPose:
     confidence ``conf`` (T, 15) (weight sums), the same in world coordinates ``world`` (Z up,
     floor at 0), the ROI pixel count ``roi_pixels`` (T,), and the height of the ROI's top
     ``top`` (T,) and whether the ROI touches the image edge ``top_edge`` (T,)
-    (``sim.posture.mask_top``, ``mask_at_edge``: the fall alarm's second view of a drop)."""
+    (``sim.posture.mask_top``, ``mask_at_edge``: the fall alarm's second view of a drop), the
+    clip's ``camera`` mounting, and ``joints`` (T, 15, 3) camera metres, the joint model's
+    joints (:func:`with_joints`; None until then)."""
 
     kp: np.ndarray
     conf: np.ndarray
@@ -54,6 +56,8 @@ class ClipPose:
     name: str = ""
     top: np.ndarray | None = None
     top_edge: np.ndarray | None = None
+    camera: object | None = None
+    joints: np.ndarray | None = None
 
 
 def camera_of(clip):
@@ -115,7 +119,8 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
     return ClipPose(kp, conf, world, roi_px, int(clip.meta.get("lead_in", 0)),
                     float(clip.meta.get("fps", 30.0)),
                     top=None if masks is None else mask_top(clip.depth, masks, intr, cam),
-                    top_edge=None if masks is None else mask_at_edge(masks, clip.depth))
+                    top_edge=None if masks is None else mask_at_edge(masks, clip.depth),
+                    camera=cam)
 
 
 def visible(clip, k):
@@ -139,7 +144,7 @@ class ClipTruth:
     """What the joint and posture evaluations need of a clip's ground truth, without its
     frames (:func:`clip_poses` keeps these, so thousands of clips fit in memory): the joints
     (T, 15, 3), per frame which joints are visible and whether the person is seen, the
-    posture labels and the intrinsics."""
+    posture labels, the intrinsics and the motion (``sim.joints.motion_of``)."""
 
     joints: np.ndarray | None
     visible: np.ndarray | None
@@ -147,6 +152,7 @@ class ClipTruth:
     posture: np.ndarray | None
     intrinsics: object
     frames: int
+    motion: str = "other"
 
     @property
     def parts(self):
@@ -162,9 +168,10 @@ class ClipTruth:
             vis = np.stack([visible(clip, k) for k in range(T)])
         if clip.person is not None:
             seen = np.array([person_seen(clip, k) for k in range(T)], dtype=bool)
+        from .joints import motion_of
         return cls(clip.joints, vis, seen,
                    None if clip.posture is None else np.asarray(clip.posture),
-                   clip.intrinsics, T)
+                   clip.intrinsics, T, motion_of(clip.meta))
 
 
 def _ap(conf, hit, n_visible):
@@ -177,8 +184,22 @@ def _ap(conf, hit, n_visible):
     return float((prec * tp).sum() / n_visible)
 
 
-def joints_eval(items):
-    """Figures over ``items`` [(clip, ClipPose)], scored frames only (from the lead-in on)."""
+def with_joints(items, jmodel):
+    """``items`` [(clip, ClipPose)] with each pose's ``joints`` set by the joint model
+    ``jmodel`` (``sim.joints.JointModel``) from its key points; returns ``items``."""
+    for _, pose in items:
+        if pose.camera is None:
+            raise ValueError(f"{pose.name or 'a clip'}: key points without a camera mounting")
+        pose.joints = jmodel.predict_camera(pose.world, pose.conf, pose.camera)
+    return items
+
+
+def joints_eval(items, points="kp"):
+    """Figures over ``items`` [(clip, ClipPose)], scored frames only (from the lead-in on), of
+    the poses' key points (``points="kp"``: the chip's centroids) or of their joint model's
+    joints (``"joints"``, :func:`with_joints`)."""
+    if points not in ("kp", "joints"):
+        raise ValueError(f"points must be 'kp' or 'joints', not {points!r}")
     err = [[] for _ in range(N_PARTS)]       # per joint: distances of visible + predicted
     confs = [[] for _ in range(N_PARTS)]
     nvis = np.zeros(N_PARTS, dtype=np.int64)
@@ -186,11 +207,14 @@ def joints_eval(items):
     for clip, pose in items:
         if clip.joints is None or clip.parts is None:
             raise ValueError("joints eval needs clips with joints and parts ground truth")
+        pts = pose.kp if points == "kp" else pose.joints
+        if pts is None:
+            raise ValueError(f"{pose.name or 'a clip'}: no joints (sim.pose_eval.with_joints)")
         for k in range(pose.lead_in, clip.frames):
             frames += 1
             vis = visible(clip, k)
             nvis += vis
-            d = np.linalg.norm(pose.kp[k] - clip.joints[k], axis=1)
+            d = np.linalg.norm(pts[k] - clip.joints[k], axis=1)
             for j in np.flatnonzero(vis & np.isfinite(d)):
                 err[j].append(d[j])
                 confs[j].append(pose.conf[k, j])
@@ -332,13 +356,15 @@ def sums_of_summary(hw):
 
 
 def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alarm=None,
-                top=None, top_edge=None):
+                top=None, top_edge=None, jmodel=None):
     """Key points, posture and fall alarm of consecutive frames from their key-point sums
     (what the host does with the hardware's summaries; ``top``, ``top_edge``: the person
     mask's top and edge flags, ``sim.posture.mask_top`` and ``mask_at_edge`` of the hardware's
     person bits). Returns a dict of per-frame lists:
-    ``kp`` (camera m), ``world``, ``uv`` (pixels), ``present``, ``posture``, and ``alarms``
-    (frame positions where the fall alarm fired)."""
+    ``kp`` (camera m), ``world``, ``uv`` (pixels), ``present``, ``posture``, ``alarms``
+    (frame positions where the fall alarm fired), and the joint model's (``jmodel``, default
+    the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels)."""
+    from .joints import JointModel
     from .posture import FallAlarm, PostureModel, cut_by_edge, postures
     i = intrinsics
     kp = np.stack([key_points(s, i.fx, i.fy, i.cx, i.cy, params) for s in sums])
@@ -349,5 +375,8 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     alarm = FallAlarm() if alarm is None else alarm
     fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top, top_edge=top_edge)
     uv = np.stack([s.centroids()[:, :2] for s in sums])
+    jm = JointModel.load() if jmodel is None else jmodel
+    joints = jm.predict_camera(world, conf, camera)
     return {"kp": kp, "world": world, "uv": uv, "present": np.isfinite(kp[..., 0]),
-            "posture": [str(p) for p in posture], "alarms": fired}
+            "posture": [str(p) for p in posture], "alarms": fired, "joints": joints,
+            "joints_uv": i.project(joints)}

@@ -107,11 +107,33 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     j = json.loads(out.read_text())
     assert {"map_10cm", "mean_error_m", "per_joint"} <= set(j) and len(j["per_joint"]) == 15
     assert 0 <= j["map_10cm"] <= 1 and 0 < j["mean_error_m"] < 2 and j["frames"] == 3
+    assert j["joint_model"] == "shipped" and len(j["key_points"]["per_joint"]) == 15
+    assert j["key_points"]["mean_error_m"] != j["mean_error_m"]
     # the key-point method alone, on the true part labels, is far closer
     assert main(["eval", "--task", "joints", "--data", str(data), "--labels", "truth",
                  "--json", str(tmp_path / "t.json")]) == 0
-    t = json.loads((tmp_path / "t.json").read_text())
-    assert t["labels"] == "truth" and t["mean_error_m"] < min(0.1, j["mean_error_m"])
+    t = json.loads((tmp_path / "t.json").read_text())["key_points"]
+    assert t["mean_error_m"] < min(0.1, j["key_points"]["mean_error_m"])
+    # a joint model trained here (on the tiny render's training clips) is the one scored
+    jm = tmp_path / "j.npz"
+    assert main(["train", "--task", "joints", "--data", str(data), "--out", str(jm),
+                 "--hidden", "8"]) == 0
+    assert main(["eval", "--task", "joints", "--data", str(data), "--joint-model", str(jm),
+                 "--json", str(tmp_path / "m.json")]) == 0
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["joint_model"] == str(jm) and m["key_points"] == j["key_points"]
+    assert m["mean_error_m"] != j["mean_error_m"]
+    # the test clip's mocap motion is kept out of the joint model's training, and scored apart
+    from sim.dataset import clip_header
+    from sim.evaluate import clip_paths
+    from sim.joints import JointModel, motion_of
+    tests = {motion_of(clip_header(p)[0]) for p in clip_paths(data, "test").paths}
+    tr = JointModel.load(jm).training
+    assert set(tr["held_out_motions"]) == {t for t in tests if t.startswith("bvh:")}
+    assert not set(tr["motions"]) & set(tr["held_out_motions"])
+    assert sum(g["clips"] for n, g in m["by_motion"].items() if n != "unseen_motions") == 1
+    assert m["by_motion"]["unseen_motions"]["map_10cm"] == m["map_10cm"]
+    assert "mocap_seen" not in m["by_motion"]
     pm = tmp_path / "p.json"
     assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pm)]) == 0
     assert json.loads(pm.read_text())["format"] == "pcnnpose-posture-tree"
@@ -199,6 +221,12 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "cannot read"),
     (["eval", "--task", "joints", "--data", ".", "--model", "/nonexistent.json"],
      "no such model"),
+    (["eval", "--task", "joints", "--data", ".", "--joint-model", "/nonexistent.npz"],
+     "cannot read"),
+    (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--hidden", "a"],
+     "--hidden"),
+    (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--lag", "-1"],
+     "--lag"),
 ])
 def test_eval_bad_usage(argv, message, capsys):
     assert main(argv) == 2

@@ -1,0 +1,253 @@
+"""The host's joint model: 3D joints from the chip's key points (issue 6, docs/keypoints.md 3).
+
+The chip reports, per part, the weighted centroid of the pixels the tree gave that part
+(``golden.keypoints.key_points``). Where the tree mislabels, a centroid is pulled toward the
+parts around it (a hand's toward the elbow and torso). The joint model learns how the fifteen
+centroids of one frame sit relative to the true joints, on the training splits' frames only,
+and predicts every joint from all of them: a small multilayer perceptron (two ReLU layers),
+evaluated here in NumPy from the weights in ``golden/models/joints.npz``.
+
+* Input (:func:`features`), per frame, in world coordinates (Z up, floor at 0: the camera
+  mounting removes the camera's tilt): each key point relative to the confidence-weighted mean
+  of the frame's key points (0 where the part has none), which parts have one, each part's
+  share of the frame's weight, and the mean's height; with ``lag`` > 0 also the change of all
+  of these since frame ``k - lag`` (causal: frame ``k`` uses frames ``<= k`` only).
+* Output: every joint relative to that mean. A frame with fewer than :data:`MIN_POINTS` key
+  points gets no joints (NaN); a joint whose part has no key point is predicted too, with
+  confidence 0 (it ranks last in the average precision).
+* The key points stay what the posture tree and the fall alarm read: both were learned and
+  tuned on them (docs/keypoints.md 4). The joints are what ``eval --task joints`` scores and
+  what the host reports.
+
+Training: :func:`train_joints` (``pcnnpose train --task joints``), scikit-learn's
+``MLPRegressor`` with a fixed seed.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from golden.tree import N_PARTS
+
+__all__ = ["JointModel", "JointModelError", "features", "train_joints", "default_joint_path",
+           "training_rows", "motion_of", "test_motions", "MIN_POINTS", "HIDDEN", "LAG"]
+
+#: A frame needs this many key points for the joint model; fewer: no joints.
+MIN_POINTS = 3
+#: The shipped model's hidden layers and frame lag (chosen on a validation render,
+#: docs/keypoints.md 3).
+HIDDEN = (512, 256)
+LAG = 0
+#: Training sets of at least this many frames stop when a held-out tenth stops improving.
+EARLY_STOP_FRAMES = 200
+
+
+class JointModelError(ValueError):
+    """A joint model file that cannot be used."""
+
+
+def default_joint_path():
+    return Path(__file__).resolve().parent.parent / "golden" / "models" / "joints.npz"
+
+
+def motion_of(meta):
+    """The motion a clip's body performs, from its meta's ``source``: ``"bvh:NAME.bvh"`` for a
+    mocap clip (whatever start time it was cut at), ``"procedural"`` for the renderer's own
+    motions, ``"other"`` for anything else (e.g. a PNG folder)."""
+    src = str((meta or {}).get("source", ""))
+    if "bvh:" in src:
+        return "bvh:" + src.split("bvh:", 1)[1].split("@", 1)[0]
+    return "procedural" if "procedural" in src else "other"
+
+
+def test_motions(folders):
+    """The mocap motions of the test splits of ``folders``: a joint model that learns how
+    bodies move must not see them, so that those test splits hold motions it never saw (a
+    render's split draws its own test BVH files: another render's training split holds them)."""
+    from .dataset import clip_header
+    from .evaluate import clip_paths
+    out = set()
+    for d in folders:
+        try:
+            paths = clip_paths(d, "test").paths
+        except ValueError:
+            continue                       # a folder without test clips holds none back
+        out |= {motion_of(clip_header(p)[0]) for p in paths}
+    return sorted(m for m in out if m.startswith("bvh:"))
+
+
+def _lagged(x, lag):
+    """``x`` (T, ...) shifted ``lag`` frames later (the first frames repeat frame 0)."""
+    if lag <= 0 or len(x) == 0:
+        return x
+    return np.concatenate([np.repeat(x[:1], min(lag, len(x)), axis=0), x[:-lag]], axis=0)[:len(x)]
+
+
+def features(world, conf, lag=0):
+    """``(X, ref, n)`` of a clip's frames: the inputs (T, F), the confidence-weighted mean of
+    each frame's key points (T, 3) and the number of key points (T,). ``world`` (T, 15, 3) m
+    (NaN = no key point), ``conf`` (T, 15) the parts' weight sums."""
+    world = np.asarray(world, dtype=np.float64)
+    conf = np.asarray(conf, dtype=np.float64)
+    if world.ndim != 3 or world.shape[1:] != (N_PARTS, 3) or conf.shape != world.shape[:2]:
+        raise ValueError(f"joint features: key points {world.shape} and confidences "
+                         f"{conf.shape} are not (T, {N_PARTS}, 3) and (T, {N_PARTS})")
+    have = np.isfinite(world).all(axis=2)
+    w = np.where(have, np.maximum(conf, 0.0), 0.0)
+    tot = w.sum(axis=1)
+    safe = np.where(have[..., None], world, 0.0)
+    ref = (safe * w[..., None]).sum(axis=1) / np.maximum(tot, 1e-12)[:, None]
+    rel = np.where(have[..., None], world - ref[:, None], 0.0)
+    share = w / np.maximum(tot, 1e-12)[:, None]
+    x = np.concatenate([rel.reshape(len(world), -1), have.astype(np.float64), share,
+                        ref[:, 2:3]], axis=1)
+    if lag > 0:
+        x = np.concatenate([x, x - _lagged(x, lag)], axis=1)
+    return x, ref, have.sum(axis=1)
+
+
+@dataclass
+class JointModel:
+    """Standardisation (``mean``, ``scale``) and the perceptron's layers (``weights[i]``
+    (in, out), ``biases[i]`` (out,); ReLU between them, none after the last)."""
+
+    mean: np.ndarray
+    scale: np.ndarray
+    weights: list
+    biases: list
+    lag: int = 0
+    training: dict = field(default_factory=dict)
+
+    FORMAT = "pcnnpose-joint-mlp"
+
+    @property
+    def n_inputs(self):
+        return 2 * (5 * N_PARTS + 1) if self.lag > 0 else 5 * N_PARTS + 1
+
+    def predict_world(self, world, conf):
+        """(T, 15, 3) world joints of a clip's frames (consecutive: ``lag`` looks back), NaN in
+        frames with fewer than :data:`MIN_POINTS` key points."""
+        x, ref, n = features(world, conf, self.lag)
+        h = (x - self.mean) / self.scale
+        for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ wt + b
+            if i < len(self.weights) - 1:
+                h = np.maximum(h, 0.0)
+        out = h.reshape(len(x), N_PARTS, 3) + ref[:, None]
+        out[n < MIN_POINTS] = np.nan
+        return out
+
+    def predict_camera(self, world, conf, camera):
+        """The same joints in camera coordinates (``camera``: ``sim.camera.Camera``)."""
+        out = self.predict_world(world, conf)
+        return camera.world_to_camera(out.reshape(-1, 3)).reshape(out.shape)
+
+    def save(self, path):
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"format": self.FORMAT, "version": 1, "parts": N_PARTS, "lag": self.lag,
+                "layers": len(self.weights), "training": self.training}
+        arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+                  "mean": self.mean.astype(np.float32), "scale": self.scale.astype(np.float32)}
+        for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
+            arrays[f"w{i}"] = np.asarray(wt, dtype=np.float32)
+            arrays[f"b{i}"] = np.asarray(b, dtype=np.float32)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        p.write_bytes(buf.getvalue())
+        return p
+
+    @classmethod
+    def load(cls, path=None):
+        p = Path(path) if path is not None else default_joint_path()
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except OSError as e:
+            raise JointModelError(f"joint model {p}: cannot read "
+                                  f"({getattr(e, 'strerror', None) or e})") from None
+        except ValueError as e:
+            raise JointModelError(f"joint model {p}: not an NPZ file ({e})") from None
+        try:
+            meta = json.loads(bytes(arrays["meta"].astype(np.uint8)).decode())
+        except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+            raise JointModelError(f"joint model {p}: not a {cls.FORMAT} file") from None
+        if not isinstance(meta, dict) or meta.get("format") != cls.FORMAT:
+            raise JointModelError(f"joint model {p}: not a {cls.FORMAT} file")
+        if meta.get("version") != 1 or meta.get("parts") != N_PARTS:
+            raise JointModelError(f"joint model {p}: made for another version or part set")
+        try:
+            layers = int(meta["layers"])
+            m = cls(arrays["mean"].astype(np.float64), arrays["scale"].astype(np.float64),
+                    [arrays[f"w{i}"].astype(np.float64) for i in range(layers)],
+                    [arrays[f"b{i}"].astype(np.float64) for i in range(layers)],
+                    int(meta["lag"]), dict(meta.get("training", {})))
+        except (KeyError, TypeError, ValueError) as e:
+            raise JointModelError(f"joint model {p}: missing or bad field ({e})") from None
+        m._check(p)
+        return m
+
+    def _check(self, p):
+        width = self.n_inputs
+        ok = self.lag >= 0 and len(self.weights) >= 1 and len(self.weights) == len(self.biases)
+        ok = ok and self.mean.shape == (width,) and self.scale.shape == (width,)
+        for wt, b in zip(self.weights, self.biases):
+            ok = ok and wt.ndim == 2 and wt.shape[0] == width and b.shape == (wt.shape[1],)
+            width = wt.shape[1] if wt.ndim == 2 else -1
+        ok = ok and width == 3 * N_PARTS
+        if not ok:
+            raise JointModelError(f"joint model {p}: inconsistent layer shapes")
+        arrays = [self.mean, self.scale, *self.weights, *self.biases]
+        if not all(np.isfinite(a).all() for a in arrays) or not (self.scale > 0).all():
+            raise JointModelError(f"joint model {p}: non-finite weights or a zero scale")
+
+
+def training_rows(items, lag=LAG):
+    """``(X, Y)`` of every frame of ``items`` [(ClipTruth, ClipPose)] with at least
+    :data:`MIN_POINTS` key points: inputs, and the true joints relative to the key points'
+    mean, in world coordinates (the clips' own camera mountings)."""
+    xs, ys = [], []
+    for clip, pose in items:
+        if clip.joints is None:
+            raise ValueError(f"{pose.name}: joint training needs clips with joints")
+        if pose.camera is None:
+            raise ValueError(f"{pose.name}: no camera mounting on the key points")
+        x, ref, n = features(pose.world, pose.conf, lag)
+        truth = pose.camera.camera_to_world(np.asarray(clip.joints, dtype=np.float64))
+        ok = n >= MIN_POINTS
+        xs.append(x[ok])
+        ys.append((truth[ok] - ref[ok][:, None]).reshape(-1, 3 * N_PARTS))
+    if not xs or sum(len(x) for x in xs) == 0:
+        raise ValueError("joint training: no frame with key points")
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200):
+    """Learn the joint model on the training frames of ``items`` [(ClipTruth, ClipPose)]."""
+    import warnings
+
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.neural_network import MLPRegressor
+    x, y = training_rows(items, lag)
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0)
+    scale = np.where(scale > 1e-9, scale, 1.0)
+    # early stopping holds out a tenth of the frames: only where that is enough to judge by
+    mlp = MLPRegressor(hidden_layer_sizes=tuple(hidden), alpha=1e-3, max_iter=max_iter,
+                       early_stopping=len(x) >= EARLY_STOP_FRAMES, random_state=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        mlp.fit((x - mean) / scale, y)
+
+    def f32(a):                                    # the precision the file keeps
+        return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+    return JointModel(f32(mean), f32(scale), [f32(w) for w in mlp.coefs_],
+                      [f32(b) for b in mlp.intercepts_], int(lag),
+                      {"frames": int(len(x)), "hidden": list(hidden), "seed": seed,
+                       "iterations": int(mlp.n_iter_), "alpha": 1e-3})

@@ -1,0 +1,171 @@
+"""The host's joint model (sim/joints.py): its inputs, what it learns, its file."""
+
+import json
+
+import numpy as np
+import pytest
+
+from golden.tree import N_PARTS
+from sim.camera import Camera, Intrinsics
+from sim.joints import MIN_POINTS, JointModel, JointModelError, features, train_joints
+from sim.pose_eval import ClipPose, ClipTruth, joints_eval, with_joints
+
+
+def _camera():
+    return Camera(intrinsics=Intrinsics.from_fov(176, 144), height_m=1.2, pitch_deg=8.0)
+
+
+def test_features_are_relative_to_the_confidence_weighted_mean():
+    world = np.zeros((1, N_PARTS, 3))
+    world[0, :, 0] = np.arange(N_PARTS)
+    world[0, :, 2] = 1.0
+    world[0, 3] = np.nan                      # part 3 has no key point
+    conf = np.ones((1, N_PARTS))
+    conf[0, 0] = 3.0
+    x, ref, n = features(world, conf)
+    have = np.arange(N_PARTS) != 3
+    w = np.where(have, conf[0], 0)
+    mean_x = (world[0, have, 0] * w[have]).sum() / w.sum()
+    assert n[0] == N_PARTS - 1 and ref[0] == pytest.approx([mean_x, 0, 1])
+    rel = x[0, :3 * N_PARTS].reshape(N_PARTS, 3)
+    assert rel[3].tolist() == [0, 0, 0] and rel[0, 0] == pytest.approx(-mean_x)
+    assert x[0, 3 * N_PARTS:4 * N_PARTS].tolist() == have.astype(float).tolist()
+    assert x[0, 4 * N_PARTS + 3] == 0 and x[0, 4 * N_PARTS:5 * N_PARTS].sum() == pytest.approx(1)
+    assert x[0, -1] == 1.0                   # the mean's height
+
+
+def test_lagged_features_are_the_change_since_lag_frames_back():
+    rng = np.random.default_rng(1)
+    world = rng.normal(size=(6, N_PARTS, 3))
+    conf = rng.uniform(300, 900, size=(6, N_PARTS))
+    x0, _, _ = features(world, conf)
+    x2, _, _ = features(world, conf, lag=2)
+    f = x0.shape[1]
+    assert x2.shape == (6, 2 * f) and (x2[:, :f] == x0).all()
+    assert (x2[:2, f:] == x0[:2] - x0[0]).all() and (x2[5, f:] == x0[5] - x0[3]).all()
+
+
+def test_features_reject_other_shapes():
+    with pytest.raises(ValueError, match="not"):
+        features(np.zeros((4, N_PARTS - 1, 3)), np.zeros((4, N_PARTS - 1)))
+
+
+#: One body's joints about its centre (world m), the same in every test clip.
+_BODY = np.random.default_rng(99).normal(scale=0.3, size=(N_PARTS, 3))
+
+
+def _items(rng, clips, offset):
+    """Clips of one body turning about the vertical and walking about, whose key points are
+    the joints moved by a fixed per-joint ``offset`` (world m) plus noise: a bias a model can
+    learn to undo."""
+    cam = _camera()
+    items = []
+    for c in range(clips):
+        T = 40
+        yaw = rng.uniform(0, 2 * np.pi, size=T)
+        rot = np.zeros((T, 3, 3))
+        rot[:, 0, 0] = rot[:, 1, 1] = np.cos(yaw)
+        rot[:, 0, 1], rot[:, 1, 0] = -np.sin(yaw), np.sin(yaw)
+        rot[:, 2, 2] = 1
+        centre = np.array([rng.uniform(-1, 1), rng.uniform(2, 4), 0])
+        truth_w = centre + np.einsum("tij,pj->tpi", rot, _BODY) + rng.normal(
+            scale=0.03, size=(T, N_PARTS, 3))
+        truth_w[..., 2] += 1.0
+        world = truth_w + offset[None] + rng.normal(scale=0.01, size=truth_w.shape)
+        conf = rng.uniform(500, 5000, size=(T, N_PARTS))
+        kp = cam.world_to_camera(world.reshape(-1, 3)).reshape(world.shape)
+        joints = cam.world_to_camera(truth_w.reshape(-1, 3)).reshape(world.shape)
+        vis = np.ones((T, N_PARTS), bool)
+        clip = ClipTruth(joints, vis, np.ones(T, bool), None, cam.intrinsics, T)
+        items.append((clip, ClipPose(kp, conf, world, np.full(T, 500), 0, 30.0,
+                                     name=f"c{c}", camera=cam)))
+    return items
+
+
+def test_the_model_learns_to_undo_a_bias_of_the_key_points():
+    rng = np.random.default_rng(0)
+    offset = rng.normal(scale=0.15, size=(N_PARTS, 3))
+    train = _items(rng, 30, offset)
+    test = _items(rng, 6, offset)
+    jm = train_joints(train, hidden=(32,), seed=0)
+    with_joints(test, jm)
+    raw = joints_eval(test, "kp")["mean_error_m"]
+    got = joints_eval(test, "joints")
+    assert raw > 0.15 and got["mean_error_m"] < 0.5 * raw
+    assert got["coverage"] == 1.0
+
+
+def test_frames_with_too_few_key_points_get_no_joints():
+    rng = np.random.default_rng(2)
+    items = _items(rng, 3, np.zeros((N_PARTS, 3)))
+    jm = train_joints(items, hidden=(8,), seed=0, max_iter=5)
+    world = items[0][1].world.copy()
+    conf = items[0][1].conf.copy()
+    world[1, MIN_POINTS - 1:] = np.nan        # frame 1: MIN_POINTS - 1 key points
+    out = jm.predict_world(world, conf)
+    assert np.isnan(out[1]).all() and np.isfinite(out[0]).all() and np.isfinite(out[2]).all()
+    world = items[0][1].world.copy()
+    world[1, MIN_POINTS:] = np.nan            # frame 1: MIN_POINTS key points: joints for all
+    assert np.isfinite(jm.predict_world(world, conf)[1]).all()
+
+
+def test_a_saved_model_loads_to_the_same_predictions(tmp_path):
+    rng = np.random.default_rng(3)
+    items = _items(rng, 4, np.zeros((N_PARTS, 3)))
+    jm = train_joints(items, hidden=(16, 8), lag=2, seed=0, max_iter=5)
+    p = jm.save(tmp_path / "j.npz")
+    back = JointModel.load(p)
+    pose = items[0][1]
+    assert back.lag == 2 and back.training == jm.training
+    got = back.predict_world(pose.world, pose.conf)
+    assert (got == jm.predict_world(pose.world, pose.conf)).all()
+
+
+def test_the_shipped_model_loads():
+    jm = JointModel.load()
+    assert jm.training["frames"] > 10000 and len(jm.weights) >= 2
+
+
+def _corrupt(tmp_path, **change):
+    rng = np.random.default_rng(4)
+    jm = train_joints(_items(rng, 2, np.zeros((N_PARTS, 3))), hidden=(4,), seed=0, max_iter=2)
+    p = jm.save(tmp_path / "ok.npz")
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(change)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    return bad
+
+
+def test_bad_model_files_are_refused_with_a_reason(tmp_path):
+    with pytest.raises(JointModelError, match="cannot read"):
+        JointModel.load(tmp_path / "none.npz")
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(JointModelError, match="not an NPZ"):
+        JointModel.load(tmp_path / "text.npz")
+    other = np.frombuffer(json.dumps({"format": "x"}).encode(), np.uint8)
+    with pytest.raises(JointModelError, match="not a pcnnpose-joint-mlp"):
+        JointModel.load(_corrupt(tmp_path, meta=other))
+    with pytest.raises(JointModelError, match="inconsistent"):
+        JointModel.load(_corrupt(tmp_path, b0=np.zeros(3, np.float32)))
+    with pytest.raises(JointModelError, match="non-finite"):
+        JointModel.load(_corrupt(tmp_path, w0=np.full((5 * N_PARTS + 1, 4), np.nan, np.float32)))
+    with pytest.raises(JointModelError, match="missing"):
+        JointModel.load(_drop(tmp_path, "w1"))
+
+
+def _drop(tmp_path, key):
+    p = _corrupt(tmp_path)
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files if k != key}
+    np.savez(p, **arrays)
+    return p
+
+
+def test_the_motion_of_a_clip_is_its_bvh_file_whatever_the_cut():
+    from sim.joints import motion_of
+    assert motion_of({"source": "synthetic bvh:002_03.bvh@0.872s"}) == "bvh:002_03.bvh"
+    assert motion_of({"source": "synthetic bvh:002_03.bvh@4.100s"}) == "bvh:002_03.bvh"
+    assert motion_of({"source": "synthetic procedural:walk"}) == "procedural"
+    assert motion_of({"source": "png:/some/folder"}) == "other" == motion_of({})
