@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -166,12 +167,15 @@ class JointModel:
     def load(cls, path=None):
         p = Path(path) if path is not None else default_joint_path()
         try:
-            with np.load(p, allow_pickle=False) as z:
+            z = np.load(p, allow_pickle=False)
+            if not hasattr(z, "files"):           # a single .npy array
+                raise ValueError("one array, not an archive")
+            with z:
                 arrays = {k: z[k] for k in z.files}
         except OSError as e:
             raise JointModelError(f"joint model {p}: cannot read "
                                   f"({getattr(e, 'strerror', None) or e})") from None
-        except ValueError as e:
+        except (ValueError, zipfile.BadZipFile, EOFError) as e:
             raise JointModelError(f"joint model {p}: not an NPZ file ({e})") from None
         try:
             meta = json.loads(bytes(arrays["meta"].astype(np.uint8)).decode())

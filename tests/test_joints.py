@@ -144,6 +144,12 @@ def test_bad_model_files_are_refused_with_a_reason(tmp_path):
     (tmp_path / "text.npz").write_text("hello")
     with pytest.raises(JointModelError, match="not an NPZ"):
         JointModel.load(tmp_path / "text.npz")
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04cut short")
+    with pytest.raises(JointModelError, match="not an NPZ"):
+        JointModel.load(tmp_path / "cut.npz")
+    np.save(tmp_path / "one.npy", np.zeros(3))
+    with pytest.raises(JointModelError, match="not an NPZ"):
+        JointModel.load(tmp_path / "one.npy")
     other = np.frombuffer(json.dumps({"format": "x"}).encode(), np.uint8)
     with pytest.raises(JointModelError, match="not a pcnnpose-joint-mlp"):
         JointModel.load(_corrupt(tmp_path, meta=other))
