@@ -167,10 +167,10 @@ class JointModel:
     def load(cls, path=None):
         p = Path(path) if path is not None else default_joint_path()
         try:
-            z = np.load(p, allow_pickle=False)
-            if not hasattr(z, "files"):           # a single .npy array
-                raise ValueError("one array, not an archive")
-            with z:
+            with open(p, "rb") as fh:                 # closed whatever np.load makes of it
+                z = np.load(fh, allow_pickle=False)
+                if not hasattr(z, "files"):           # a single .npy array
+                    raise ValueError("one array, not an archive")
                 arrays = {k: z[k] for k in z.files}
         except OSError as e:
             raise JointModelError(f"joint model {p}: cannot read "
