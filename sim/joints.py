@@ -1,4 +1,4 @@
-"""The host's joint model: 3D joints from the chip's key points (issue 6, docs/keypoints.md 3).
+"""The host's joint model: 3D joints from the chip's key points (issue 6, docs/keypoints.md 2b).
 
 The chip reports, per part, the weighted centroid of the pixels the tree gave that part
 (``golden.keypoints.key_points``). Where the tree mislabels, a centroid is pulled toward the
@@ -13,8 +13,9 @@ evaluated here in NumPy from the weights in ``golden/models/joints.npz``.
   share of the frame's weight, and the mean's height; with ``lag`` > 0 also the change of all
   of these since frame ``k - lag`` (causal: frame ``k`` uses frames ``<= k`` only).
 * Output: every joint relative to that mean. A frame with fewer than :data:`MIN_POINTS` key
-  points gets no joints (NaN); a joint whose part has no key point is predicted too, with
-  confidence 0 (it ranks last in the average precision).
+  points gets no joints (NaN); a joint whose part has no key point is predicted too (its
+  confidence, the part's weight sum, is below one full-weight pixel: it ranks last in the
+  average precision).
 * The key points stay what the posture tree and the fall alarm read: both were learned and
   tuned on them (docs/keypoints.md 4). The joints are what ``eval --task joints`` scores and
   what the host reports.
@@ -41,7 +42,7 @@ __all__ = ["JointModel", "JointModelError", "features", "train_joints", "default
 #: A frame needs this many key points for the joint model; fewer: no joints.
 MIN_POINTS = 3
 #: The shipped model's hidden layers and frame lag (chosen on a validation render,
-#: docs/keypoints.md 3).
+#: docs/keypoints.md 2b).
 HIDDEN = (512, 256)
 LAG = 0
 #: Training sets of at least this many frames stop when a held-out tenth stops improving.
