@@ -469,7 +469,9 @@ def _train_posture(args):
 
 
 def _train_joints(args):
-    from .joints import HIDDEN, LAG, train_joints
+    from .dataset import clip_header
+    from .evaluate import ClipSet
+    from .joints import HIDDEN, LAG, motion_of, test_motions, train_joints
     from .pose_eval import clip_poses
     try:
         hidden = HIDDEN if args.hidden is None else tuple(int(v) for v in args.hidden.split(","))
@@ -478,9 +480,6 @@ def _train_joints(args):
     lag = LAG if args.lag is None else args.lag
     if not hidden or min(hidden) < 1 or lag < 0:
         raise UsageError("--hidden widths must be >= 1 and --lag >= 0")
-    from .dataset import clip_header
-    from .evaluate import ClipSet
-    from .joints import motion_of, test_motions
     model = _parts_model(args.model)
     held = set(test_motions(args.data))
     every = _training_clips(args.data)

@@ -361,7 +361,7 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     (what the host does with the hardware's summaries; ``top``, ``top_edge``: the person
     mask's top and edge flags, ``sim.posture.mask_top`` and ``mask_at_edge`` of the hardware's
     person bits). Returns a dict of per-frame lists:
-    ``kp`` (camera m), ``world``, ``uv`` (pixels), ``present``, ``posture``, ``alarms``
+    ``kp`` (camera m), ``world``, ``present``, ``posture``, ``alarms``
     (frame positions where the fall alarm fired), and the joint model's (``jmodel``, default
     the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels)."""
     from .joints import JointModel
@@ -374,9 +374,8 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     posture = postures(pm, world, conf, fps)
     alarm = FallAlarm() if alarm is None else alarm
     fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top, top_edge=top_edge)
-    uv = np.stack([s.centroids()[:, :2] for s in sums])
     jm = JointModel.load() if jmodel is None else jmodel
     joints = jm.predict_camera(world, conf, camera)
-    return {"kp": kp, "world": world, "uv": uv, "present": np.isfinite(kp[..., 0]),
+    return {"kp": kp, "world": world, "present": np.isfinite(kp[..., 0]),
             "posture": [str(p) for p in posture], "alarms": fired, "joints": joints,
             "joints_uv": i.project(joints)}
