@@ -442,11 +442,36 @@ def _detect_overrides(pairs):
     return out
 
 
-def _training_clips(data):
+def _training_clips(data, held=()):
     """The training split of every folder in ``data`` (``--data DIR [DIR ...]``), one
-    :class:`sim.evaluate.ClipSet`."""
+    :class:`sim.evaluate.ClipSet`, without the clips that perform a motion in ``held``."""
     from .evaluate import ClipSet, clip_paths
-    return ClipSet([p for d in data for p in clip_paths(d, "train").paths])
+    paths = [p for d in data for p in clip_paths(d, "train").paths]
+    if held:
+        from .dataset import clip_header
+        from .joints import motion_of
+        held = set(held)
+        paths = [p for p in paths if motion_of(clip_header(p)[0]) not in held]
+    return ClipSet(paths)
+
+
+def _unseen_motion_clips(args, what):
+    """``(clips, held)``: the training clips of ``args.data`` minus those whose mocap motion
+    is in any of their test splits (``held``), so that every test split holds motions the
+    model never saw; ``--all-motions`` keeps them all (how the models before session 23 were
+    trained)."""
+    from .joints import test_motions
+    every = _training_clips(args.data)
+    held = [] if args.all_motions else test_motions(args.data)
+    clips = _training_clips(args.data, held) if held else every
+    if not len(clips):
+        raise UsageError("no training clip left once the test splits' motions are held out "
+                         "(--all-motions keeps them)")
+    if held:
+        print(f"train {what}: {len(clips)} training clip(s); {len(every) - len(clips)} more "
+              f"perform a mocap motion of a test split ({', '.join(held)}) and are left out "
+              "(--all-motions keeps them)")
+    return clips, held
 
 
 def _train_posture(args):
@@ -455,10 +480,10 @@ def _train_posture(args):
     if args.max_depth < 1 or args.min_leaf < 1:
         raise UsageError("--max-depth and --min-leaf must be >= 1")
     model = _parts_model(args.model)
-    clips = _training_clips(args.data)
+    clips, held = _unseen_motion_clips(args, "posture")
     X, y = posture_data(clip_poses(clips, model, progress=True))
     pm = train_posture(X, y, max_depth=args.max_depth, min_leaf=args.min_leaf, seed=args.seed)
-    pm.training.update({"data": [str(d) for d in args.data],
+    pm.training.update({"data": [str(d) for d in args.data], "held_out_motions": held,
                         "parts_model": str(args.model or "shipped"), "clips": len(clips)})
     path = pm.save(args.out)
     leaves = sum(f < 0 for f in pm.feature)
@@ -470,8 +495,7 @@ def _train_posture(args):
 
 def _train_joints(args):
     from .dataset import clip_header
-    from .evaluate import ClipSet
-    from .joints import HIDDEN, LAG, motion_of, test_motions, train_joints
+    from .joints import HIDDEN, LAG, motion_of, train_joints
     from .pose_eval import clip_poses
     try:
         hidden = HIDDEN if args.hidden is None else tuple(int(v) for v in args.hidden.split(","))
@@ -480,22 +504,17 @@ def _train_joints(args):
     lag = LAG if args.lag is None else args.lag
     if not hidden or min(hidden) < 1 or lag < 0:
         raise UsageError("--hidden widths must be >= 1 and --lag >= 0")
+    if not args.alpha > 0:
+        raise UsageError("--alpha must be > 0")
     model = _parts_model(args.model)
-    held = set(test_motions(args.data))
-    every = _training_clips(args.data)
-    motion = {p: motion_of(clip_header(p)[0]) for p in every.paths}
-    clips = ClipSet([p for p in every.paths if motion[p] not in held])
-    if not len(clips):
-        raise UsageError("no training clip left once the test splits' motions are held out")
-    print(f"train joints: {len(clips)} training clip(s); {len(every) - len(clips)} more "
-          f"perform a mocap motion of a test split ({', '.join(sorted(held)) or 'none'}) "
-          "and are left out")
+    clips, held = _unseen_motion_clips(args, "joints")
+    motion = {p: motion_of(clip_header(p)[0]) for p in clips.paths}
     t = time.time()
     items = clip_poses(clips, model, progress=True)
-    jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed)
+    jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed, alpha=args.alpha)
     jm.training.update({"data": [str(d) for d in args.data], "clips": len(clips),
                         "parts_model": str(args.model or "shipped"),
-                        "held_out_motions": sorted(held),
+                        "held_out_motions": held,
                         "motions": sorted({motion[p] for p in clips.paths}),
                         "seconds": round(time.time() - t, 1)})
     path = jm.save(args.out)
@@ -528,7 +547,7 @@ def cmd_train(args):
         raise UsageError(f"--layers must be 1..{MAX_LAYERS}, not {args.layers}")
     if args.per_frame < 1:
         raise UsageError("--per-frame must be >= 1")
-    clips = _training_clips(args.data)
+    clips, held = _unseen_motion_clips(args, "parts")
     frames = part_frames(clips, progress=True)
     print(f"train: {len(frames)} frames of {len(clips)} training clip(s) from "
           f"{', '.join(map(str, args.data))}")
@@ -538,6 +557,7 @@ def cmd_train(args):
     bar.close()
     model.training["data"] = str(args.data[0]) if len(args.data) == 1 else [
         str(d) for d in args.data]
+    model.training["held_out_motions"] = held
     path = model.save(args.out)
     tr = model.training
     print(f"wrote {path}: {model.n_layers} layers, {4 ** model.n_layers} leaves "
@@ -548,22 +568,24 @@ def cmd_train(args):
 
 
 def _tree_training(model, args):
-    """``(folders, per_frame, seed)`` of the pixels the tree was trained on, for the forest
-    baseline and Fig. 7: ``--train-data`` if given, else the folders the model file records
-    when they are all here, else ``--data``'s training split (with a note)."""
+    """``(folders, per_frame, seed, held)`` of the pixels the tree was trained on, for the
+    forest baseline and Fig. 7: ``--train-data`` if given, else the folders the model file
+    records when they are all here, else ``--data``'s training split (with a note); ``held``
+    are the motions whose clips the training left out, as the model file records them."""
     from .parts_eval import TRAIN_PER_FRAME
     tr = model.training or {}
     per_frame, seed = int(tr.get("per_frame", TRAIN_PER_FRAME)), int(tr.get("seed", 0))
+    held = [str(m) for m in tr.get("held_out_motions") or ()]
     if args.train_data:
-        return [Path(d) for d in args.train_data], per_frame, seed
+        return [Path(d) for d in args.train_data], per_frame, seed, held
     rec = tr.get("data")
     rec = [rec] if isinstance(rec, str) else list(rec or [])
     if rec and all(Path(d).is_dir() for d in rec):
-        return [Path(d) for d in rec], per_frame, seed
+        return [Path(d) for d in rec], per_frame, seed, held
     print(f"note: the model's training data ({', '.join(rec) or 'not recorded'}) is not here; "
           f"the baseline and Fig. 7 use the training split of {args.data} (--train-data DIR "
           "to choose)")
-    return [Path(args.data)], per_frame, seed
+    return [Path(args.data)], per_frame, seed, held
 
 
 def _eval_parts(args):
@@ -575,11 +597,13 @@ def _eval_parts(args):
     need_train = args.baseline or args.plots
     train = pixels = None
     if need_train:
-        folders, per_frame, seed = _tree_training(model, args)
-        train = part_frames(_training_clips(folders), progress=True)
-        pixels = {"data": [str(d) for d in folders], "per_frame": per_frame, "seed": seed}
+        folders, per_frame, seed, held = _tree_training(model, args)
+        train = part_frames(_training_clips(folders, held), progress=True)
+        pixels = {"data": [str(d) for d in folders], "per_frame": per_frame, "seed": seed,
+                  "held_out_motions": held}
         print(f"baseline / Fig. 7 training pixels: the training split of "
-              f"{', '.join(pixels['data'])}, {per_frame} a frame, seed {seed}")
+              f"{', '.join(pixels['data'])}, {per_frame} a frame, seed {seed}"
+              + (f", without the clips of {len(held)} test motion(s)" if held else ""))
     print(f"eval parts: {len(test)} frames of split {args.split} from {args.data}, model "
           f"{args.model or 'shipped'} ({model.n_layers} layers), ROI {args.roi}")
     res = parts_eval(train, test, model, baseline=args.baseline,
@@ -761,6 +785,7 @@ def _geometry(p):
 
 
 def build_parser():
+    from .joints import ALPHA
     from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF
     ap = argparse.ArgumentParser(
         prog="pcnnpose",
@@ -926,6 +951,11 @@ def build_parser():
                    "widths (default 512,256)")
     p.add_argument("--lag", type=int, default=None, help="joints: also feed the change "
                    "since this many frames back (default 0: none)")
+    p.add_argument("--alpha", type=float, default=ALPHA, help="joints: the MLP's L2 penalty "
+                   f"(default {ALPHA})")
+    p.add_argument("--all-motions", action="store_true", help="train on every training clip, "
+                   "also those performing a mocap motion of a test split of --data (by "
+                   "default they are left out, so that every test split holds unseen motions)")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_train)
 

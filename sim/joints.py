@@ -37,7 +37,7 @@ import numpy as np
 from golden.tree import N_PARTS
 
 __all__ = ["JointModel", "JointModelError", "features", "train_joints", "default_joint_path",
-           "training_rows", "motion_of", "test_motions", "MIN_POINTS", "HIDDEN", "LAG"]
+           "training_rows", "motion_of", "test_motions", "MIN_POINTS", "HIDDEN", "LAG", "ALPHA"]
 
 #: A frame needs this many key points for the joint model; fewer: no joints.
 MIN_POINTS = 3
@@ -45,6 +45,7 @@ MIN_POINTS = 3
 #: docs/keypoints.md 2b).
 HIDDEN = (512, 256)
 LAG = 0
+ALPHA = 1e-3                 # the MLP's L2 penalty
 #: Training sets of at least this many frames stop when a held-out tenth stops improving.
 EARLY_STOP_FRAMES = 200
 
@@ -232,7 +233,7 @@ def training_rows(items, lag=LAG):
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200):
+def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPHA):
     """Learn the joint model on the training frames of ``items`` [(ClipTruth, ClipPose)]."""
     import warnings
 
@@ -243,7 +244,7 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200):
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
     # early stopping holds out a tenth of the frames: only where that is enough to judge by
-    mlp = MLPRegressor(hidden_layer_sizes=tuple(hidden), alpha=1e-3, max_iter=max_iter,
+    mlp = MLPRegressor(hidden_layer_sizes=tuple(hidden), alpha=alpha, max_iter=max_iter,
                        early_stopping=len(x) >= EARLY_STOP_FRAMES, random_state=seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
@@ -255,4 +256,4 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200):
     return JointModel(f32(mean), f32(scale), [f32(w) for w in mlp.coefs_],
                       [f32(b) for b in mlp.intercepts_], int(lag),
                       {"frames": int(len(x)), "hidden": list(hidden), "seed": seed,
-                       "iterations": int(mlp.n_iter_), "alpha": 1e-3})
+                       "iterations": int(mlp.n_iter_), "alpha": alpha})

@@ -136,6 +136,7 @@ def parts_eval(train_frames, test_frames, model: Model, baseline=False, seed=0, 
         fconf = np.zeros_like(conf)
         _score(tp.label, pred, fconf)
         b = confusion_json(fconf)
+        b["training_pixels"] = int(len(ps))
         b["memory"] = forest.memory_report()
         b["ops_per_pixel"] = forest.ops_per_pixel(tp)
         b["forest"] = forest.describe()

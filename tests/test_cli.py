@@ -85,8 +85,10 @@ def test_train_and_eval_parts(tmp_path, capsys):
     assert [r["layers"] for r in j["layer_sweep"]] == [1, 2]
     assert (plots / "fig7_layers.png").stat().st_size > 1000
     assert (plots / "fig8_parts.png").stat().st_size > 1000
-    # the forest trains on the tree's own training pixels: its folders, 200 a frame
-    assert j["training_pixels"] == {"data": [str(data)], "per_frame": 200, "seed": 0}
+    # the forest trains on the tree's own training pixels: its folders, 200 a frame, the same
+    # clips left out
+    assert j["training_pixels"] == {"data": [str(data)], "per_frame": 200, "seed": 0,
+                                    "held_out_motions": m["training"]["held_out_motions"]}
     # a model whose training folders are not here: --data's training split, said so
     m["training"]["data"] = str(tmp_path / "gone")
     model.write_text(json.dumps(m))
@@ -172,6 +174,78 @@ def test_train_takes_the_training_clips_of_several_folders(tmp_path, capsys):
     assert main(["train", "--data", str(a), str(b), "--out", str(tmp_path / "m.json"),
                  "--layers", "1", "--per-frame", "50"]) == 0
     assert json.loads((tmp_path / "m.json").read_text())["training"]["data"] == [str(a), str(b)]
+
+
+def _as_test_clip(src, dst):
+    """A copy of clip ``src`` at ``dst`` whose meta puts it in the test split."""
+    import numpy as np
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["split"] = "test"
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(dst, **arrays)
+
+
+@needs_mocap
+def test_train_leaves_out_the_test_splits_motions(tmp_path, capsys):
+    """Every trainer leaves out the training clips that perform a mocap motion of a test split
+    of its --data folders, records which, and --all-motions keeps them; the forest baseline
+    leaves out the same clips as the tree it is compared with."""
+    from sim.dataset import clip_header
+    from sim.evaluate import clip_paths
+    from sim.joints import motion_of
+    data = _tiny_paper(tmp_path)
+    train = {p: motion_of(clip_header(p)[0]) for p in clip_paths(data, "train").paths}
+    mocap = sorted(p for p, m in train.items() if m.startswith("bvh:"))
+    assert mocap, "the tiny render has no mocap training clip"
+    # a second folder: its test split performs the first mocap training clip's motion, its
+    # training split is a copy of another training clip
+    import shutil
+    other = tmp_path / "other"
+    other.mkdir()
+    _as_test_clip(mocap[0], other / "clip_moved.npz")
+    shutil.copy(mocap[-1], other / "clip_copy.npz")
+    train[other / "clip_copy.npz"] = train[mocap[-1]]
+    held = sorted({train[mocap[0]]} | {motion_of(clip_header(p)[0])
+                                       for p in clip_paths(data, "test").paths} - {"procedural"})
+    left = len(train) - sum(m in held for m in train.values())
+    assert left < len(train)
+    runs = {"posture": [], "joints": ["--hidden", "8"], "parts": ["--layers", "1",
+                                                                  "--per-frame", "50"]}
+    for task, extra in runs.items():
+        for keep in (False, True):
+            out = tmp_path / f"{task}{keep}-train.json"
+            model = tmp_path / (f"{task}{keep}.npz" if task == "joints" else f"{task}{keep}.json")
+            assert main(["train", "--task", task, "--data", str(data), str(other), "--out",
+                         str(model), "--json", str(out), *extra,
+                         *(["--all-motions"] if keep else [])]) == 0, task
+            tr = json.loads(out.read_text())["training"]
+            assert tr["held_out_motions"] == ([] if keep else held), task
+            if task == "posture":
+                assert tr["clips"] == (len(train) if keep else left)
+            if task == "joints":
+                assert (train[mocap[0]] in tr["motions"]) == keep
+            if task == "parts":
+                assert tr["frames"] == 3 * (len(train) if keep else left)
+    assert "are left out" in capsys.readouterr().out
+    # the baseline's pixels: the tree's folders without the clips the tree left out
+    ev = tmp_path / "ev.json"
+    assert main(["eval", "--task", "parts", "--data", str(data), "--model",
+                 str(tmp_path / "partsFalse.json"), "--baseline", "--json", str(ev)]) == 0
+    ev = json.loads(ev.read_text())
+    assert ev["training_pixels"]["held_out_motions"] == held
+    parts = json.loads((tmp_path / "partsFalse.json").read_text())["training"]
+    assert ev["baseline"]["training_pixels"] == parts["pixels"]
+    assert "without the clips of" in capsys.readouterr().out
+    # nothing left to train on: a clear error
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(mocap[0], lone / "clip_train.npz")
+    _as_test_clip(mocap[0], lone / "clip_test.npz")
+    assert main(["train", "--task", "posture", "--data", str(lone), "--out",
+                 str(tmp_path / "x.json")]) == 2
+    assert "no training clip left" in capsys.readouterr().err
 
 
 def test_sim_pcnn_stage_alone(tmp_path):
