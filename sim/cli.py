@@ -477,18 +477,24 @@ def _unseen_motion_clips(args, what):
 def _train_posture(args):
     from .pose_eval import clip_poses, posture_data
     from .posture import train_posture
-    if args.max_depth < 1 or args.min_leaf < 1:
-        raise UsageError("--max-depth and --min-leaf must be >= 1")
+    if args.trees < 1 or args.max_depth < 0 or args.min_leaf < 1:
+        raise UsageError("--trees and --min-leaf must be >= 1, --max-depth >= 0 (0: no limit)")
+    if Path(args.out).suffix.lower() != ".npz":
+        raise UsageError(f"--out {args.out}: a posture model is an NPZ file (give P.npz)")
     model = _parts_model(args.model)
     clips, held = _unseen_motion_clips(args, "posture")
     X, y = posture_data(clip_poses(clips, model, progress=True))
-    pm = train_posture(X, y, max_depth=args.max_depth, min_leaf=args.min_leaf, seed=args.seed)
+    t = time.time()
+    pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth, min_leaf=args.min_leaf,
+                       seed=args.seed)
     pm.training.update({"data": [str(d) for d in args.data], "held_out_motions": held,
-                        "parts_model": str(args.model or "shipped"), "clips": len(clips)})
+                        "parts_model": str(args.model or "shipped"), "clips": len(clips),
+                        "nodes": pm.nodes, "fit_seconds": round(time.time() - t, 1)})
     path = pm.save(args.out)
-    leaves = sum(f < 0 for f in pm.feature)
-    print(f"wrote {path}: posture tree of {len(pm.feature)} nodes ({leaves} leaves) from "
-          f"{len(X)} frames of {len(clips)} training clip(s)")
+    kind = "one tree" if pm.trees == 1 else f"a forest of {pm.trees} trees"
+    print(f"wrote {path}: posture model, {kind}, {pm.nodes} nodes ({pm.leaves} leaves), from "
+          f"{len(X)} frames of {len(clips)} training clip(s), fitted in "
+          f"{pm.training['fit_seconds']} s")
     _write_json(args.json, {"model": str(path), "training": pm.training})
     return 0
 
@@ -786,7 +792,7 @@ def _geometry(p):
 
 def build_parser():
     from .joints import ALPHA
-    from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF
+    from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF, POSTURE_TREES
     ap = argparse.ArgumentParser(
         prog="pcnnpose",
         description="PCNN depth-camera posture accelerator: simulate, build, render, bench.")
@@ -911,9 +917,10 @@ def build_parser():
     p.add_argument("--labels", choices=["tree", "truth"], default="tree", help="joints, "
                    "posture: the body-part tree's labels (default) or the true part labels "
                    "(the key-point method alone)")
-    p.add_argument("--posture-model", default=None, help="posture: the posture tree "
+    p.add_argument("--posture-model", default=None, help="posture: the posture model "
                    "(pcnnpose train --task posture; default: the shipped "
-                   "golden/models/posture.json)")
+                   "golden/models/posture.npz; the single tree's JSON files of before session "
+                   "23 load too)")
     p.add_argument("--joint-model", default=None, help="joints: the joint model that turns "
                    "the key points into joints (pcnnpose train --task joints; default: the "
                    "shipped golden/models/joints.npz); the JSON's key_points field scores the "
@@ -928,23 +935,28 @@ def build_parser():
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("train", help="train the body-part tree (or the posture tree, or the "
+    p = sub.add_parser("train", help="train the body-part tree (or the posture forest, or the "
                        "joint model) on a rendered dataset's training split")
     p.add_argument("--data", required=True, nargs="+", metavar="DIR", help="folder(s) of "
                    "clips (pcnnpose render --preset paper); their training splits are used")
-    p.add_argument("--out", required=True, help="model file to write (JSON; joints: NPZ)")
+    p.add_argument("--out", required=True, help="model file to write (parts: JSON; posture "
+                   "and joints: NPZ)")
     p.add_argument("--task", choices=["parts", "posture", "joints"], default="parts",
-                   help="parts: the body-part tree (default); posture: the posture tree on the "
+                   help="parts: the body-part tree (default); posture: the posture forest on the "
                    "key points of the body-part model --model; joints: the joint model "
                    "(sim/joints.py) on the same key points")
     p.add_argument("--model", default=None, help="posture: the body-part model whose key "
                    "points it learns from (default: the shipped one)")
     p.add_argument("--layers", type=int, default=6, help="tree layers, 1..6 (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="pixel sampling seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="the seed of the pixel draw, the "
+                   "forest or the MLP (default 0)")
     p.add_argument("--per-frame", type=int, default=300, help="training pixels drawn per "
                    "frame (default 300)")
+    p.add_argument("--trees", type=int, default=POSTURE_TREES, help="posture: trees of the "
+                   f"random forest (default {POSTURE_TREES}; 1: one decision tree on every "
+                   "frame, the model shipped until session 23)")
     p.add_argument("--max-depth", type=int, default=POSTURE_DEPTH, help="posture: tree depth "
-                   f"(default {POSTURE_DEPTH})")
+                   f"(default {POSTURE_DEPTH}; 0: no limit)")
     p.add_argument("--min-leaf", type=int, default=POSTURE_MIN_LEAF, help="posture: frames "
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
     p.add_argument("--hidden", default=None, metavar="N,N", help="joints: hidden layer "

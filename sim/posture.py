@@ -6,8 +6,8 @@ docs/keypoints.md 3-4).
   causal: frame ``k`` uses frames ``<= k`` only, as a live system would.
 * Posture: :func:`features` (heights of the head, neck, torso, hips, knees and hands; hands
   above the shoulders; trunk tilt; vertical and horizontal extent; horizontal and vertical
-  speed) -> a shallow decision tree learned on the training split's frames
-  (:func:`train_posture`), shipped as ``golden/models/posture.json`` (:class:`PostureModel`).
+  speed) -> a random forest learned on the training split's frames (:func:`train_posture`),
+  shipped as ``golden/models/posture.npz`` (:class:`PostureModel`).
 * Fall alarm (:class:`FallAlarm`): a fast drop of the upper body of a well-seen person, then,
   0.8 s after the drop began, half a second in which the person is only seen lying low, or
   not seen.
@@ -24,7 +24,8 @@ import numpy as np
 from .body import J
 
 __all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelError",
-           "train_posture", "default_posture_path", "POSTURE_DEPTH", "POSTURE_MIN_LEAF",
+           "train_posture", "default_posture_path", "POSTURE_TREES", "POSTURE_DEPTH",
+           "POSTURE_MIN_LEAF",
            "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge", "EDGE_PX", "upper_height",
            "UPPER_BODY", "postures", "NO_PERSON"]
 
@@ -117,79 +118,177 @@ class PostureModelError(ValueError):
 
 
 def default_posture_path():
-    return Path(__file__).resolve().parent.parent / "golden" / "models" / "posture.json"
+    return Path(__file__).resolve().parent.parent / "golden" / "models" / "posture.npz"
 
 
 @dataclass
 class PostureModel:
-    """A binary decision tree over :data:`FEATURES`: node ``i`` tests ``x[feature[i]] <=
-    threshold[i]`` (left) or not (right); leaves (``feature == -1``) hold ``label``."""
+    """A forest of binary decision trees over :data:`FEATURES`, all trees' nodes in one set of
+    arrays. Node ``i`` tests ``float32(x[feature[i]]) <= threshold[i]`` (then ``left[i]``, else
+    ``right[i]``: indices into the same arrays); a leaf (``feature == -1``) holds how many
+    training frames of each class reached it, ``counts[i]`` (its tree's bootstrap draw). Tree
+    ``t`` starts at node
+    ``roots[t]``. A frame's class has the largest sum of its leaves' fractions over the trees
+    (the earlier class on a tie), as scikit-learn's random forest votes. One tree whose leaves
+    hold a single class each is the decision tree shipped until session 23, which
+    :meth:`load` still reads from its JSON file."""
 
-    feature: list
-    threshold: list
-    left: list
-    right: list
-    label: list
+    feature: np.ndarray
+    threshold: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    counts: np.ndarray
+    roots: np.ndarray
     training: dict
+    #: scikit-learn's trees compare the features rounded to float32 (the old JSON tree: not)
+    float32_inputs: bool = True
 
-    FORMAT = "pcnnpose-posture-tree"
+    FORMAT = "pcnnpose-posture-forest"
+    TREE_FORMAT = "pcnnpose-posture-tree"          # the single tree's JSON (read only)
+
+    def __post_init__(self):
+        self.feature = np.asarray(self.feature, dtype=np.int64)
+        self.threshold = np.asarray(self.threshold, dtype=np.float64)
+        self.left = np.asarray(self.left, dtype=np.int64)
+        self.right = np.asarray(self.right, dtype=np.int64)
+        self.counts = np.asarray(self.counts, dtype=np.int64)
+        self.roots = np.asarray(self.roots, dtype=np.int64)
+        tot = self.counts.sum(axis=1, keepdims=True) if self.counts.ndim == 2 else 1
+        self.value = self.counts / np.maximum(tot, 1)       # each leaf's class fractions
+
+    @property
+    def trees(self):
+        return len(self.roots)
+
+    @property
+    def nodes(self):
+        return len(self.feature)
+
+    @property
+    def leaves(self):
+        return int((self.feature < 0).sum())
+
+    def votes(self, X):
+        """(len(X), len(POSTURES)) sums of the leaves' class fractions."""
+        X = np.asarray(X, dtype=np.float64)
+        if self.float32_inputs:
+            X = X.astype(np.float32).astype(np.float64)
+        rows = np.arange(len(X))
+        out = np.zeros((len(X), len(POSTURES)))
+        for root in self.roots:
+            node = np.full(len(X), root, dtype=np.int64)
+            while True:
+                f = self.feature[node]
+                inner = f >= 0
+                if not inner.any():
+                    break
+                go_left = X[rows, np.maximum(f, 0)] <= self.threshold[node]
+                node = np.where(inner, np.where(go_left, self.left[node], self.right[node]),
+                                node)
+            out += self.value[node]
+        return out
 
     def predict(self, X):
-        X = np.asarray(X, dtype=np.float64)
-        node = np.zeros(len(X), dtype=np.int64)
-        feat = np.asarray(self.feature)
-        thr = np.asarray(self.threshold)
-        left, right = np.asarray(self.left), np.asarray(self.right)
-        for _ in range(len(feat)):
-            f = feat[node]
-            inner = f >= 0
-            if not inner.any():
-                break
-            go_left = X[np.arange(len(X)), np.maximum(f, 0)] <= thr[node]
-            node = np.where(inner, np.where(go_left, left[node], right[node]), node)
-        return np.asarray(POSTURES)[np.asarray(self.label)[node]]
-
-    def to_json(self):
-        return {"format": self.FORMAT, "version": 1, "features": list(FEATURES),
-                "classes": list(POSTURES), "feature": self.feature,
-                "threshold": [round(float(t), 6) for t in self.threshold], "left": self.left,
-                "right": self.right, "label": self.label, "training": self.training}
+        return np.asarray(POSTURES)[np.argmax(self.votes(X), axis=1)]
 
     def save(self, path):
+        """Write the model as an NPZ file (``path`` as given, no suffix added)."""
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(self.to_json(), indent=1) + "\n")
+        meta = {"format": self.FORMAT, "version": 1, "features": list(FEATURES),
+                "classes": list(POSTURES), "training": self.training}
+        with open(p, "wb") as f:
+            np.savez_compressed(f, meta=np.array(json.dumps(meta)),
+                                feature=self.feature.astype(np.int16),
+                                threshold=self.threshold, left=self.left.astype(np.int32),
+                                right=self.right.astype(np.int32),
+                                counts=self.counts.astype(np.uint32),
+                                roots=self.roots.astype(np.int32))
         return p
 
     @classmethod
     def load(cls, path=None):
+        """The model in ``path`` (default: the shipped one): this class's NPZ file, or the
+        single tree's JSON file of the models before session 23."""
         p = Path(path) if path is not None else default_posture_path()
         try:
-            d = json.loads(p.read_text())
+            head = p.read_bytes()[:2]
         except OSError as e:
             raise PostureModelError(f"posture model {p}: cannot read ({e.strerror})") from None
-        except json.JSONDecodeError as e:
-            raise PostureModelError(f"posture model {p}: not JSON ({e})") from None
-        if not isinstance(d, dict) or d.get("format") != cls.FORMAT:
-            raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} file")
+        m = cls._load_npz(p) if head == b"PK" else cls._load_tree_json(p)
+        m._check(p)
+        return m
+
+    @classmethod
+    def _load_npz(cls, p):
+        import zipfile
+        names = ("feature", "threshold", "left", "right", "counts", "roots")
+        try:
+            with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+                if "meta" not in z.files:
+                    raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} file")
+                meta = json.loads(str(z["meta"]))
+                if not isinstance(meta, dict) or meta.get("format") != cls.FORMAT:
+                    raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} file")
+                missing = [k for k in names if k not in z.files]
+                if missing:
+                    raise PostureModelError(f"posture model {p}: no {', '.join(missing)}")
+                arrays = {k: z[k] for k in names}
+        except PostureModelError:
+            raise
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise PostureModelError(f"posture model {p}: not a readable NPZ file ({e})") from None
+        if meta.get("features") != list(FEATURES) or meta.get("classes") != list(POSTURES):
+            raise PostureModelError(f"posture model {p}: made for other features or classes")
+        return cls(**arrays, training=dict(meta.get("training") or {}))
+
+    @classmethod
+    def _load_tree_json(cls, p):
+        try:
+            d = json.loads(p.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise PostureModelError(f"posture model {p}: not JSON or NPZ ({e})") from None
+        if not isinstance(d, dict) or d.get("format") != cls.TREE_FORMAT:
+            raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} or "
+                                    f"{cls.TREE_FORMAT} file")
         if d.get("features") != list(FEATURES) or d.get("classes") != list(POSTURES):
             raise PostureModelError(f"posture model {p}: made for other features or classes")
         try:
-            n = len(d["feature"])
-            m = cls([int(x) for x in d["feature"]], [float(x) for x in d["threshold"]],
-                    [int(x) for x in d["left"]], [int(x) for x in d["right"]],
-                    [int(x) for x in d["label"]], dict(d.get("training", {})))
+            label = np.asarray([int(x) for x in d["label"]])
+            feature = [int(x) for x in d["feature"]]
+            counts = np.zeros((len(label), len(POSTURES)), dtype=np.int64)
+            ok = len(label) == len(feature) and ((0 <= label) & (label < len(POSTURES))).all()
+            if not ok:
+                raise PostureModelError(f"posture model {p}: inconsistent tree arrays")
+            counts[np.arange(len(label)), label] = 1
+            return cls(feature, [float(x) for x in d["threshold"]],
+                       [int(x) for x in d["left"]], [int(x) for x in d["right"]], counts, [0],
+                       dict(d.get("training", {})), float32_inputs=False)
         except (KeyError, TypeError, ValueError) as e:
+            if isinstance(e, PostureModelError):
+                raise
             raise PostureModelError(f"posture model {p}: bad field ({e})") from None
-        ok = n > 0 and all(len(getattr(m, a)) == n
-                           for a in ("threshold", "left", "right", "label"))
-        ok = ok and all(-1 <= f < len(FEATURES) for f in m.feature)
-        ok = ok and all(f < 0 or (0 < a < n and 0 < b < n)
-                        for f, a, b in zip(m.feature, m.left, m.right))
-        ok = ok and all(0 <= c < len(POSTURES) for c in m.label)
+
+    def _check(self, p):
+        n = self.nodes
+        ok = n > 0 and self.counts.shape == (n, len(POSTURES)) and all(
+            len(a) == n for a in (self.threshold, self.left, self.right))
+        ok = ok and len(self.roots) > 0 and self.roots[0] == 0 and (
+            np.diff(self.roots) > 0).all() and self.roots[-1] < n
+        if ok:
+            end = np.append(self.roots[1:], n)
+            tree_end = end[np.searchsorted(self.roots, np.arange(n), side="right") - 1]
+            inner = self.feature >= 0
+            idx = np.arange(n)
+            ok = bool(((self.feature >= -1) & (self.feature < len(FEATURES))).all())
+            # children lie after their node, inside its own tree: no loops, no jumps across
+            for c in (self.left, self.right):
+                ok = ok and bool(((c > idx) & (c < tree_end))[inner].all())
+            ok = ok and bool(np.isfinite(self.threshold).all())
+            leaf = self.counts[~inner]
+            ok = ok and bool((leaf >= 0).all() and (leaf.sum(axis=1) > 0).all())
         if not ok:
             raise PostureModelError(f"posture model {p}: inconsistent tree arrays")
-        return m
 
 
 #: The posture reported for a frame without any key point.
@@ -203,27 +302,60 @@ def postures(pmodel, world, conf, fps):
     return out
 
 
-#: The shipped posture tree's size (chosen on a validation render, docs/keypoints.md 4).
-POSTURE_DEPTH = 12
-POSTURE_MIN_LEAF = 100
+#: The shipped posture model's size (chosen on two validation renders, docs/keypoints.md 4):
+#: trees (1: a single decision tree, as shipped until session 23), depth (0: no limit) and
+#: training frames per leaf at least.
+POSTURE_TREES = 50
+POSTURE_DEPTH = 0
+POSTURE_MIN_LEAF = 20
 
 
-def train_posture(X, y, max_depth=POSTURE_DEPTH, min_leaf=POSTURE_MIN_LEAF, seed=0):
-    """Learn the tree on training frames ``X`` (features) with labels ``y`` (names)."""
+def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
+                  min_leaf=POSTURE_MIN_LEAF, seed=0):
+    """Learn the model on training frames ``X`` (features) with labels ``y`` (names): a
+    random forest of ``trees`` trees (each on a bootstrap draw of the frames, testing the
+    best of sqrt(len(FEATURES)) features at each node), or with ``trees=1`` a single decision
+    tree on all frames and features."""
+    from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
     bad = set(np.unique(y)) - set(POSTURES)
     if bad:
         raise ValueError(f"posture labels not in {POSTURES}: {sorted(bad)}")
+    if trees < 1 or max_depth < 0 or min_leaf < 1:
+        raise ValueError("a posture model needs trees >= 1, max_depth >= 0, min_leaf >= 1")
     idx = np.array([POSTURES.index(v) for v in y])
-    clf = DecisionTreeClassifier(max_depth=max_depth, min_samples_leaf=min_leaf,
-                                 random_state=seed).fit(X, idx)
-    t = clf.tree_
-    label = [int(clf.classes_[np.argmax(v)]) for v in t.value[:, 0, :]]
-    feat = [int(f) if f >= 0 else -1 for f in t.feature]
-    return PostureModel(feat, [float(v) for v in t.threshold],
-                        [int(v) for v in t.children_left], [int(v) for v in t.children_right],
-                        label, {"frames": int(len(X)), "max_depth": max_depth,
+    depth = max_depth or None
+    if trees == 1:
+        clf = DecisionTreeClassifier(max_depth=depth, min_samples_leaf=min_leaf,
+                                     random_state=seed).fit(X, idx)
+        ests = [clf]
+    else:
+        clf = RandomForestClassifier(trees, max_depth=depth, min_samples_leaf=min_leaf,
+                                     random_state=seed).fit(X, idx)
+        ests = clf.estimators_
+    cols = np.asarray(clf.classes_, dtype=np.int64)     # the classes the frames hold
+    feature, threshold, left, right, counts, roots = [], [], [], [], [], []
+    base = 0
+    for est in ests:
+        t = est.tree_
+        leaf = t.feature < 0
+        c = np.zeros((t.node_count, len(POSTURES)), dtype=np.int64)
+        # scikit-learn keeps each node's class fractions of its (bootstrap-weighted) frames
+        c[:, cols] = np.rint(t.value[:, 0, :] * t.weighted_n_node_samples[:, None])
+        if trees == 1:                     # the single tree: one class a leaf, as before
+            c = np.eye(len(POSTURES), dtype=np.int64)[np.argmax(c, axis=1)]
+        c[~leaf] = 0
+        roots.append(base)
+        feature.append(np.where(leaf, -1, t.feature))
+        threshold.append(np.where(leaf, 0.0, t.threshold))
+        left.append(np.where(leaf, -1, t.children_left + base))
+        right.append(np.where(leaf, -1, t.children_right + base))
+        counts.append(c)
+        base += t.node_count
+    return PostureModel(np.concatenate(feature), np.concatenate(threshold),
+                        np.concatenate(left), np.concatenate(right), np.concatenate(counts),
+                        roots, {"frames": int(len(X)), "trees": trees, "max_depth": max_depth,
                                 "min_leaf": min_leaf, "seed": seed})
 
 

@@ -136,9 +136,11 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     assert sum(g["clips"] for n, g in m["by_motion"].items() if n != "unseen_motions") == 1
     assert m["by_motion"]["unseen_motions"]["map_10cm"] == m["map_10cm"]
     assert "mocap_seen" not in m["by_motion"]
-    pm = tmp_path / "p.json"
-    assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pm)]) == 0
-    assert json.loads(pm.read_text())["format"] == "pcnnpose-posture-tree"
+    pm = tmp_path / "p.npz"
+    assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pm),
+                 "--trees", "5", "--min-leaf", "2"]) == 0
+    from sim.posture import PostureModel
+    assert PostureModel.load(pm).trees == 5
     assert main(["eval", "--task", "posture", "--data", str(data), "--posture-model", str(pm),
                  "--json", str(out)]) == 0
     j = json.loads(out.read_text())
@@ -162,7 +164,7 @@ def test_train_takes_the_training_clips_of_several_folders(tmp_path, capsys):
     b.mkdir()
     for k, c in enumerate(clips):
         shutil.copy(c, (a if k % 2 else b) / c.name)
-    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    one, two = tmp_path / "one.npz", tmp_path / "two.npz"
     assert main(["train", "--task", "posture", "--data", str(data), "--out", str(one),
                  "--min-leaf", "5", "--json", str(tmp_path / "o.json")]) == 0
     assert main(["train", "--task", "posture", "--data", str(a), str(b), "--out", str(two),
@@ -211,12 +213,12 @@ def test_train_leaves_out_the_test_splits_motions(tmp_path, capsys):
                                        for p in clip_paths(data, "test").paths} - {"procedural"})
     left = len(train) - sum(m in held for m in train.values())
     assert left < len(train)
-    runs = {"posture": [], "joints": ["--hidden", "8"], "parts": ["--layers", "1",
+    runs = {"posture": ["--trees", "3"], "joints": ["--hidden", "8"], "parts": ["--layers", "1",
                                                                   "--per-frame", "50"]}
     for task, extra in runs.items():
         for keep in (False, True):
             out = tmp_path / f"{task}{keep}-train.json"
-            model = tmp_path / (f"{task}{keep}.npz" if task == "joints" else f"{task}{keep}.json")
+            model = tmp_path / (f"{task}{keep}.json" if task == "parts" else f"{task}{keep}.npz")
             assert main(["train", "--task", task, "--data", str(data), str(other), "--out",
                          str(model), "--json", str(out), *extra,
                          *(["--all-motions"] if keep else [])]) == 0, task
@@ -244,7 +246,7 @@ def test_train_leaves_out_the_test_splits_motions(tmp_path, capsys):
     shutil.copy(mocap[0], lone / "clip_train.npz")
     _as_test_clip(mocap[0], lone / "clip_test.npz")
     assert main(["train", "--task", "posture", "--data", str(lone), "--out",
-                 str(tmp_path / "x.json")]) == 2
+                 str(tmp_path / "x.npz")]) == 2
     assert "no training clip left" in capsys.readouterr().err
 
 
@@ -288,8 +290,11 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "no such model"),
     (["train", "--data", "/nonexistent", "--out", "/tmp/m.json"], "neither a clip file"),
     (["train", "--data", ".", "--out", "/tmp/m.json", "--layers", "7"], "--layers"),
-    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.json", "--max-depth", "0"],
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--max-depth", "-1"],
      "--max-depth"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--trees", "0"],
+     "--trees"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.json"], "NPZ file"),
     (["sim", "--model", "/nonexistent.json"], "no such model"),
     (["eval", "--task", "posture", "--data", ".", "--posture-model", "/nonexistent.json"],
      "cannot read"),

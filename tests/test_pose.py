@@ -338,8 +338,9 @@ def test_fall_alarm_ignores_a_person_cut_by_the_image_edge():
 # --- posture tree -------------------------------------------------------------------------
 
 def _stump(f, thr, lo, hi):
-    return PostureModel([f, -1, -1], [thr, 0, 0], [1, -1, -1], [2, -1, -1],
-                        [0, POSTURES.index(lo), POSTURES.index(hi)], {})
+    counts = np.zeros((3, len(POSTURES)), dtype=int)
+    counts[1, POSTURES.index(lo)] = counts[2, POSTURES.index(hi)] = 1
+    return PostureModel([f, -1, -1], [thr, 0, 0], [1, -1, -1], [2, -1, -1], counts, [0], {})
 
 
 def test_posture_tree_predicts_and_round_trips(tmp_path):
@@ -347,7 +348,7 @@ def test_posture_tree_predicts_and_round_trips(tmp_path):
     X = np.zeros((2, len(FEATURES)))
     X[1, FEATURES.index("upper_z")] = 1.2
     assert list(m.predict(X)) == ["lying", "standing"]
-    p = m.save(tmp_path / "p.json")
+    p = m.save(tmp_path / "p.npz")
     assert list(PostureModel.load(p).predict(X)) == ["lying", "standing"]
 
 
@@ -355,10 +356,47 @@ def test_posture_tree_learns_a_separable_rule():
     rng = np.random.default_rng(1)
     X = rng.uniform(0, 2, (400, len(FEATURES)))
     y = np.where(X[:, FEATURES.index("upper_z")] < 0.6, "lying", "standing")
-    m = train_posture(X, y, max_depth=2, min_leaf=5)
-    assert (m.predict(X) == y).mean() > 0.97
+    for trees in (1, 7):
+        m = train_posture(X, y, trees=trees, max_depth=2, min_leaf=5)
+        assert m.trees == trees and (m.predict(X) == y).mean() > 0.97
     with pytest.raises(ValueError, match="not in"):
         train_posture(X, np.full(400, "dancing"))
+
+
+def test_posture_forest_votes_as_scikit_learn_does(tmp_path):
+    """The forest's vote (the sum of each tree's leaf fractions) gives scikit-learn's
+    predictions exactly, before and after a save and load, and differs from one tree's."""
+    from sklearn.ensemble import RandomForestClassifier
+    rng = np.random.default_rng(2)
+    X = rng.normal(0, 1, (3000, len(FEATURES)))
+    cls = np.array(POSTURES[:5])
+    noisy = np.abs(X[:, :3] + 0.8 * rng.normal(0, 1, (3000, 3)))
+    y = cls[(noisy.argmax(1) + (X[:, 3] > 0.5) * 2) % 5]
+    m = train_posture(X[:2000], y[:2000], trees=15, min_leaf=10, seed=4)
+    ref = RandomForestClassifier(15, min_samples_leaf=10, random_state=4).fit(
+        X[:2000], [POSTURES.index(v) for v in y[:2000]])
+    want = np.asarray(POSTURES)[ref.classes_[ref.predict_proba(X[2000:]).argmax(1)]]
+    assert (m.predict(X[2000:]) == want).all()
+    back = PostureModel.load(m.save(tmp_path / "f.npz"))
+    assert (back.predict(X[2000:]) == want).all() and back.trees == 15
+    one = train_posture(X[:2000], y[:2000], trees=1, min_leaf=10)
+    assert (one.predict(X[2000:]) != want).mean() > 0.02
+    assert (m.predict(X[2000:]) == y[2000:]).mean() > (one.predict(X[2000:]) == y[2000:]).mean()
+
+
+def test_the_single_trees_json_file_still_loads(tmp_path):
+    """The JSON tree shipped until session 23 loads, and predicts by its own rule: the
+    feature, unrounded, at most the threshold goes left."""
+    d = {"format": "pcnnpose-posture-tree", "version": 1, "features": list(FEATURES),
+         "classes": list(POSTURES), "feature": [0, -1, -1], "threshold": [0.1, -2, -2],
+         "left": [1, -1, -1], "right": [2, -1, -1],
+         "label": [0, POSTURES.index("lying"), POSTURES.index("sitting")], "training": {}}
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(d))
+    m = PostureModel.load(p)
+    X = np.zeros((3, len(FEATURES)))
+    X[:, 0] = [0.05, 0.1, np.nextafter(0.1, 1)]      # the last rounds to 0.1 in float32
+    assert list(m.predict(X)) == ["lying", "lying", "sitting"] and m.trees == 1
 
 
 def test_no_key_points_means_no_posture():
@@ -368,9 +406,21 @@ def test_no_key_points_means_no_posture():
     assert list(postures(m, w, c, 30.0)) == ["standing"] * 2 + ["none"] + ["standing"] * 2
 
 
+def _npz(path, **over):
+    """A posture NPZ file: the stump's arrays with ``over`` replacing some."""
+    m = _stump(0, 0.5, "lying", "standing")
+    m.save(path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(over)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
 @pytest.mark.parametrize("text, message", [
-    ("{", "not JSON"),
-    ('{"format": "x"}', "not a pcnnpose-posture-tree"),
+    ("{", "not JSON or NPZ"),
+    ('{"format": "x"}', "not a pcnnpose-posture-forest"),
     (json.dumps({"format": "pcnnpose-posture-tree", "features": ["a"],
                  "classes": list(POSTURES)}), "other features"),
 ])
@@ -381,12 +431,45 @@ def test_bad_posture_model_files(tmp_path, text, message):
         PostureModel.load(p)
 
 
-def test_inconsistent_posture_tree_is_refused(tmp_path):
-    d = _stump(0, 0.5, "lying", "standing").to_json()
-    d["left"][0] = 7
-    p = tmp_path / "bad.json"
-    p.write_text(json.dumps(d))
-    with pytest.raises(PostureModelError, match="inconsistent"):
+@pytest.mark.parametrize("case, message", [
+    ("missing", "cannot read"),
+    ("cut", "not a readable NPZ"),
+    ("other_format", "not a pcnnpose-posture-forest"),
+    ("no_counts", "no counts"),
+    ("loop", "inconsistent"),
+    ("jump", "inconsistent"),
+    ("empty_leaf", "inconsistent"),
+    ("nan", "inconsistent"),
+    ("roots", "inconsistent"),
+    ("features", "other features"),
+])
+def test_bad_posture_npz_files(tmp_path, case, message):
+    """Every way a forest file can be wrong is refused with a reason, never used."""
+    p = tmp_path / "bad.npz"
+    if case == "cut":
+        _npz(p)
+        p.write_bytes(p.read_bytes()[:60])
+    elif case == "other_format":
+        np.savez(p, meta=np.array(json.dumps({"format": "pcnnpose-joint-model"})))
+    elif case == "no_counts":
+        _npz(p)
+        with np.load(p) as z:
+            arrays = {k: z[k] for k in z.files if k != "counts"}
+        np.savez(p, **arrays)
+    elif case == "loop":
+        _npz(p, left=np.array([0, -1, -1], np.int32))
+    elif case == "jump":
+        _npz(p, right=np.array([5, -1, -1], np.int32))
+    elif case == "empty_leaf":
+        _npz(p, counts=np.zeros((3, len(POSTURES)), np.uint32))
+    elif case == "nan":
+        _npz(p, threshold=np.array([np.nan, 0, 0]))
+    elif case == "roots":
+        _npz(p, roots=np.array([1], np.int32))
+    elif case == "features":
+        meta = {"format": "pcnnpose-posture-forest", "features": ["a"], "classes": []}
+        _npz(p, meta=np.array(json.dumps(meta)))
+    with pytest.raises(PostureModelError, match=message):
         PostureModel.load(p)
 
 
