@@ -16,7 +16,7 @@ evaluated here in NumPy from the weights in ``golden/models/joints.npz``.
   points gets no joints (NaN); a joint whose part has no key point is predicted too (its
   confidence, the part's weight sum, is below one full-weight pixel: it ranks last in the
   average precision).
-* The key points stay what the posture tree and the fall alarm read: both were learned and
+* The key points stay what the posture forest and the fall alarm read: both were learned and
   tuned on them (docs/keypoints.md 4). The joints are what ``eval --task joints`` scores and
   what the host reports.
 

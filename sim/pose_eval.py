@@ -280,7 +280,7 @@ def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progre
 
 def posture_data(items):
     """``(X, y)``: posture features and labels of every frame of ``items`` [(clip,
-    ClipPose)] (the training set of the posture tree)."""
+    ClipPose)] (the training set of the posture model)."""
     from .posture import features
     X, y = [], []
     for clip, pose in items:
