@@ -791,7 +791,7 @@ def _geometry(p):
 
 
 def build_parser():
-    from .joints import ALPHA
+    from .joints import ALPHA, HIDDEN
     from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF, POSTURE_TREES
     ap = argparse.ArgumentParser(
         prog="pcnnpose",
@@ -960,7 +960,7 @@ def build_parser():
     p.add_argument("--min-leaf", type=int, default=POSTURE_MIN_LEAF, help="posture: frames "
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
     p.add_argument("--hidden", default=None, metavar="N,N", help="joints: hidden layer "
-                   "widths (default 512,256)")
+                   f"widths (default {','.join(map(str, HIDDEN))})")
     p.add_argument("--lag", type=int, default=None, help="joints: also feed the change "
                    "since this many frames back (default 0: none)")
     p.add_argument("--alpha", type=float, default=ALPHA, help="joints: the MLP's L2 penalty "

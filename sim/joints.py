@@ -43,9 +43,9 @@ __all__ = ["JointModel", "JointModelError", "features", "train_joints", "default
 MIN_POINTS = 3
 #: The shipped model's hidden layers and frame lag (chosen on a validation render,
 #: docs/keypoints.md 2b).
-HIDDEN = (512, 256)
+HIDDEN = (1024, 512)
 LAG = 0
-ALPHA = 1e-3                 # the MLP's L2 penalty
+ALPHA = 0.01                 # the MLP's L2 penalty
 #: Training sets of at least this many frames stop when a held-out tenth stops improving.
 EARLY_STOP_FRAMES = 200
 
