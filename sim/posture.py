@@ -25,9 +25,8 @@ from .body import J
 
 __all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelError",
            "train_posture", "default_posture_path", "POSTURE_TREES", "POSTURE_DEPTH",
-           "POSTURE_MIN_LEAF",
-           "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge", "EDGE_PX", "upper_height",
-           "UPPER_BODY", "postures", "NO_PERSON"]
+           "POSTURE_MIN_LEAF", "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge",
+           "EDGE_PX", "upper_height", "UPPER_BODY", "postures", "NO_PERSON"]
 
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
@@ -127,11 +126,10 @@ class PostureModel:
     arrays. Node ``i`` tests ``float32(x[feature[i]]) <= threshold[i]`` (then ``left[i]``, else
     ``right[i]``: indices into the same arrays); a leaf (``feature == -1``) holds how many
     training frames of each class reached it, ``counts[i]`` (its tree's bootstrap draw). Tree
-    ``t`` starts at node
-    ``roots[t]``. A frame's class has the largest sum of its leaves' fractions over the trees
-    (the earlier class on a tie), as scikit-learn's random forest votes. One tree whose leaves
-    hold a single class each is the decision tree shipped until session 23, which
-    :meth:`load` still reads from its JSON file."""
+    ``t`` starts at node ``roots[t]``. A frame's class has the largest sum of its leaves'
+    fractions over the trees (the earlier class on a tie), as scikit-learn's random forest
+    votes. One tree whose leaves hold a single class each is the decision tree shipped until
+    session 23, which :meth:`load` still reads from its JSON file."""
 
     feature: np.ndarray
     threshold: np.ndarray
@@ -240,6 +238,10 @@ class PostureModel:
             raise PostureModelError(f"posture model {p}: not a readable NPZ file ({e})") from None
         if meta.get("features") != list(FEATURES) or meta.get("classes") != list(POSTURES):
             raise PostureModelError(f"posture model {p}: made for other features or classes")
+        ints = ("feature", "left", "right", "counts", "roots")
+        if (not all(arrays[k].dtype.kind in "iu" for k in ints)
+                or arrays["threshold"].dtype.kind != "f"):
+            raise PostureModelError(f"posture model {p}: inconsistent tree arrays (types)")
         return cls(**arrays, training=dict(meta.get("training") or {}))
 
     @classmethod

@@ -442,6 +442,7 @@ def test_bad_posture_model_files(tmp_path, text, message):
     ("nan", "inconsistent"),
     ("roots", "inconsistent"),
     ("features", "other features"),
+    ("types", "inconsistent"),
 ])
 def test_bad_posture_npz_files(tmp_path, case, message):
     """Every way a forest file can be wrong is refused with a reason, never used."""
@@ -466,6 +467,8 @@ def test_bad_posture_npz_files(tmp_path, case, message):
         _npz(p, threshold=np.array([np.nan, 0, 0]))
     elif case == "roots":
         _npz(p, roots=np.array([1], np.int32))
+    elif case == "types":
+        _npz(p, threshold=np.array(["a", "b", "c"]))
     elif case == "features":
         meta = {"format": "pcnnpose-posture-forest", "features": ["a"], "classes": []}
         _npz(p, meta=np.array(json.dumps(meta)))
