@@ -443,35 +443,35 @@ def _detect_overrides(pairs):
 
 
 def _training_clips(data, held=()):
-    """The training split of every folder in ``data`` (``--data DIR [DIR ...]``), one
-    :class:`sim.evaluate.ClipSet`, without the clips that perform a motion in ``held``."""
+    """``(clips, motion)``: the training split of every folder in ``data`` (``--data DIR
+    [DIR ...]``) without the clips that perform a motion in ``held``, one
+    :class:`sim.evaluate.ClipSet`, and the motion (``sim.joints.motion_of``) of every
+    training clip, ``{path: motion}``, each clip's header read once for it."""
+    from .dataset import clip_header
     from .evaluate import ClipSet, clip_paths
+    from .joints import motion_of
     paths = [p for d in data for p in clip_paths(d, "train").paths]
-    if held:
-        from .dataset import clip_header
-        from .joints import motion_of
-        held = set(held)
-        paths = [p for p in paths if motion_of(clip_header(p)[0]) not in held]
-    return ClipSet(paths)
+    motion = {p: motion_of(clip_header(p)[0]) for p in paths}
+    held = set(held)
+    return ClipSet([p for p in paths if motion[p] not in held]), motion
 
 
 def _unseen_motion_clips(args, what):
-    """``(clips, held)``: the training clips of ``args.data`` minus those whose mocap motion
-    is in any of their test splits (``held``), so that every test split holds motions the
-    model never saw; ``--all-motions`` keeps them all (how the models before session 23 were
-    trained)."""
+    """``(clips, held, motion)``: the training clips of ``args.data`` minus those whose mocap
+    motion is in any of their test splits (``held``), so that every test split holds motions
+    the model never saw (``--all-motions`` keeps them all, how the models before session 23
+    were trained), and every training clip's motion."""
     from .joints import test_motions
-    every = _training_clips(args.data)
     held = [] if args.all_motions else test_motions(args.data)
-    clips = _training_clips(args.data, held) if held else every
+    clips, motion = _training_clips(args.data, held)
     if not len(clips):
         raise UsageError("no training clip left once the test splits' motions are held out "
                          "(--all-motions keeps them)")
     if held:
-        print(f"train {what}: {len(clips)} training clip(s); {len(every) - len(clips)} more "
+        print(f"train {what}: {len(clips)} training clip(s); {len(motion) - len(clips)} more "
               f"perform a mocap motion of a test split ({', '.join(held)}) and are left out "
               "(--all-motions keeps them)")
-    return clips, held
+    return clips, held, motion
 
 
 def _train_posture(args):
@@ -482,7 +482,7 @@ def _train_posture(args):
     if Path(args.out).suffix.lower() != ".npz":
         raise UsageError(f"--out {args.out}: a posture model is an NPZ file (give P.npz)")
     model = _parts_model(args.model)
-    clips, held = _unseen_motion_clips(args, "posture")
+    clips, held, _ = _unseen_motion_clips(args, "posture")
     X, y = posture_data(clip_poses(clips, model, progress=True))
     t = time.time()
     pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth, min_leaf=args.min_leaf,
@@ -500,8 +500,7 @@ def _train_posture(args):
 
 
 def _train_joints(args):
-    from .dataset import clip_header
-    from .joints import HIDDEN, LAG, motion_of, train_joints
+    from .joints import HIDDEN, LAG, train_joints
     from .pose_eval import clip_poses
     try:
         hidden = HIDDEN if args.hidden is None else tuple(int(v) for v in args.hidden.split(","))
@@ -513,8 +512,7 @@ def _train_joints(args):
     if not args.alpha > 0:
         raise UsageError("--alpha must be > 0")
     model = _parts_model(args.model)
-    clips, held = _unseen_motion_clips(args, "joints")
-    motion = {p: motion_of(clip_header(p)[0]) for p in clips.paths}
+    clips, held, motion = _unseen_motion_clips(args, "joints")
     t = time.time()
     items = clip_poses(clips, model, progress=True)
     jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed, alpha=args.alpha)
@@ -553,7 +551,7 @@ def cmd_train(args):
         raise UsageError(f"--layers must be 1..{MAX_LAYERS}, not {args.layers}")
     if args.per_frame < 1:
         raise UsageError("--per-frame must be >= 1")
-    clips, held = _unseen_motion_clips(args, "parts")
+    clips, held, _ = _unseen_motion_clips(args, "parts")
     frames = part_frames(clips, progress=True)
     print(f"train: {len(frames)} frames of {len(clips)} training clip(s) from "
           f"{', '.join(map(str, args.data))}")
@@ -604,7 +602,7 @@ def _eval_parts(args):
     train = pixels = None
     if need_train:
         folders, per_frame, seed, held = _tree_training(model, args)
-        train = part_frames(_training_clips(folders, held), progress=True)
+        train = part_frames(_training_clips(folders, held)[0], progress=True)
         pixels = {"data": [str(d) for d in folders], "per_frame": per_frame, "seed": seed,
                   "held_out_motions": held}
         print(f"baseline / Fig. 7 training pixels: the training split of "
