@@ -194,7 +194,8 @@ class PostureModel:
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": self.FORMAT, "version": 1, "features": list(FEATURES),
-                "classes": list(POSTURES), "training": self.training}
+                "classes": list(POSTURES), "float32_inputs": bool(self.float32_inputs),
+                "training": self.training}
         with open(p, "wb") as f:
             np.savez_compressed(f, meta=np.array(json.dumps(meta)),
                                 feature=self.feature.astype(np.int16),
@@ -242,7 +243,8 @@ class PostureModel:
         if (not all(arrays[k].dtype.kind in "iu" for k in ints)
                 or arrays["threshold"].dtype.kind != "f"):
             raise PostureModelError(f"posture model {p}: inconsistent tree arrays (types)")
-        return cls(**arrays, training=dict(meta.get("training") or {}))
+        return cls(**arrays, training=dict(meta.get("training") or {}),
+                   float32_inputs=bool(meta.get("float32_inputs", True)))
 
     @classmethod
     def _load_tree_json(cls, p):

@@ -395,8 +395,13 @@ def test_the_single_trees_json_file_still_loads(tmp_path):
     p.write_text(json.dumps(d))
     m = PostureModel.load(p)
     X = np.zeros((3, len(FEATURES)))
-    X[:, 0] = [0.05, 0.1, np.nextafter(0.1, 1)]      # the last rounds to 0.1 in float32
+    # just under 0.1, but its float32 (0.1000000015) is above: the old tree's float64 rule
+    # sends it left, the forests' float32 rule would not
+    X[:, 0] = [0.05, np.nextafter(0.1, 0), np.nextafter(0.1, 1)]
     assert list(m.predict(X)) == ["lying", "lying", "sitting"] and m.trees == 1
+    # saved as NPZ and loaded again, it keeps its rule
+    assert list(PostureModel.load(m.save(tmp_path / "old.npz")).predict(X)) == [
+        "lying", "lying", "sitting"]
 
 
 def test_no_key_points_means_no_posture():
