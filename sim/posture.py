@@ -23,7 +23,8 @@ import numpy as np
 
 from .body import J
 
-__all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelError",
+__all__ = ["POSTURES", "FEATURES", "BASE_FEATURES", "CHANGE_FRAMES", "features",
+           "PostureModel", "PostureModelError",
            "train_posture", "default_posture_path", "POSTURE_TREES", "POSTURE_DEPTH",
            "POSTURE_MIN_LEAF", "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge",
            "EDGE_PX", "upper_height", "UPPER_BODY", "postures", "NO_PERSON"]
@@ -31,8 +32,13 @@ __all__ = ["POSTURES", "FEATURES", "features", "PostureModel", "PostureModelErro
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
 
-FEATURES = ("head_z", "neck_z", "torso_z", "hip_z", "knee_z", "hand_z", "hand_above_shoulder",
-            "upper_z", "top_z", "tilt", "extent_z", "extent_xy", "speed_xy", "speed_z")
+#: The features of one frame (the posture models before session 24 read these alone).
+BASE_FEATURES = ("head_z", "neck_z", "torso_z", "hip_z", "knee_z", "hand_z",
+                 "hand_above_shoulder", "upper_z", "top_z", "tilt", "extent_z", "extent_xy",
+                 "speed_xy", "speed_z")
+#: Each of them also as its change since this many frames back (docs/keypoints.md 4).
+CHANGE_FRAMES = 5
+FEATURES = BASE_FEATURES + tuple(f"{name}_change" for name in BASE_FEATURES)
 
 #: A part has a key point when its weight sum reaches this (one full-weight pixel).
 MIN_CONF = 255
@@ -91,7 +97,9 @@ def upper_height(world, conf):
 
 
 def features(world, conf, fps):
-    """(T, len(FEATURES)) posture features of a clip's key points."""
+    """(T, len(FEATURES)) posture features of a clip's key points: :data:`BASE_FEATURES`, then
+    the change of each since :data:`CHANGE_FRAMES` frames back (the first frames: since frame
+    0). Causal: frame ``k`` reads frames ``<= k`` only."""
     w = _causal_median(_filled(world, conf), _MEDIAN_FRAMES)
     z = w[:, :, 2]
     hip = 0.5 * (w[:, J["l_hip"]] + w[:, J["r_hip"]])
@@ -107,9 +115,11 @@ def features(world, conf, fps):
     ext_xy = np.linalg.norm(w[:, :, :2].max(axis=1) - w[:, :, :2].min(axis=1), axis=1)
     speed_xy = np.linalg.norm(_rate(hip[:, :2], _SPEED_XY_FRAMES, fps), axis=1)
     speed_z = _rate(upper, _SPEED_Z_FRAMES, fps)
-    return np.stack([z[:, J["head"]], z[:, J["neck"]], z[:, J["torso"]], hip[:, 2], knee,
+    base = np.stack([z[:, J["head"]], z[:, J["neck"]], z[:, J["torso"]], hip[:, 2], knee,
                      hands, hands - shoulders, upper, top, tilt, ext_z, ext_xy, speed_xy,
                      speed_z], axis=1)
+    back = np.maximum(np.arange(len(base)) - CHANGE_FRAMES, 0)
+    return np.concatenate([base, base - base[back]], axis=1)
 
 
 class PostureModelError(ValueError):
@@ -122,7 +132,8 @@ def default_posture_path():
 
 @dataclass
 class PostureModel:
-    """A forest of binary decision trees over :data:`FEATURES`, all trees' nodes in one set of
+    """A forest of binary decision trees over :data:`FEATURES` (``inputs``: the models before
+    session 24 read :data:`BASE_FEATURES` alone, the first columns), all trees' nodes in one set of
     arrays. Node ``i`` tests ``float32(x[feature[i]]) <= threshold[i]`` (then ``left[i]``, else
     ``right[i]``: indices into the same arrays); a leaf (``feature == -1``) holds how many
     training frames of each class reached it, ``counts[i]`` (its tree's bootstrap draw). Tree
@@ -140,6 +151,8 @@ class PostureModel:
     training: dict
     #: scikit-learn's trees compare the features rounded to float32 (the old JSON tree: not)
     float32_inputs: bool = True
+    #: the features the model reads: the first ``len(inputs)`` columns of :func:`features`
+    inputs: tuple = FEATURES
 
     FORMAT = "pcnnpose-posture-forest"
     TREE_FORMAT = "pcnnpose-posture-tree"          # the single tree's JSON (read only)
@@ -169,6 +182,10 @@ class PostureModel:
     def votes(self, X):
         """(len(X), len(POSTURES)) sums of the leaves' class fractions."""
         X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] < len(self.inputs):
+            raise ValueError(f"posture model: frames of {X.shape[1:]} features, it reads "
+                             f"{len(self.inputs)}")
+        X = X[:, :len(self.inputs)]
         if self.float32_inputs:
             X = X.astype(np.float32).astype(np.float64)
         rows = np.arange(len(X))
@@ -193,7 +210,7 @@ class PostureModel:
         """Write the model as an NPZ file (``path`` as given, no suffix added)."""
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"format": self.FORMAT, "version": 1, "features": list(FEATURES),
+        meta = {"format": self.FORMAT, "version": 1, "features": list(self.inputs),
                 "classes": list(POSTURES), "float32_inputs": bool(self.float32_inputs),
                 "training": self.training}
         with open(p, "wb") as f:
@@ -237,14 +254,22 @@ class PostureModel:
             raise
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise PostureModelError(f"posture model {p}: not a readable NPZ file ({e})") from None
-        if meta.get("features") != list(FEATURES) or meta.get("classes") != list(POSTURES):
-            raise PostureModelError(f"posture model {p}: made for other features or classes")
+        inputs = cls._inputs(p, meta)
         ints = ("feature", "left", "right", "counts", "roots")
         if (not all(arrays[k].dtype.kind in "iu" for k in ints)
                 or arrays["threshold"].dtype.kind != "f"):
             raise PostureModelError(f"posture model {p}: inconsistent tree arrays (types)")
         return cls(**arrays, training=dict(meta.get("training") or {}),
-                   float32_inputs=bool(meta.get("float32_inputs", True)))
+                   float32_inputs=bool(meta.get("float32_inputs", True)), inputs=inputs)
+
+    @staticmethod
+    def _inputs(p, meta):
+        """The features a model file says it reads: all of :data:`FEATURES`, or
+        :data:`BASE_FEATURES` (the models before session 24)."""
+        for names in (FEATURES, BASE_FEATURES):
+            if meta.get("features") == list(names) and meta.get("classes") == list(POSTURES):
+                return names
+        raise PostureModelError(f"posture model {p}: made for other features or classes")
 
     @classmethod
     def _load_tree_json(cls, p):
@@ -255,8 +280,7 @@ class PostureModel:
         if not isinstance(d, dict) or d.get("format") != cls.TREE_FORMAT:
             raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} or "
                                     f"{cls.TREE_FORMAT} file")
-        if d.get("features") != list(FEATURES) or d.get("classes") != list(POSTURES):
-            raise PostureModelError(f"posture model {p}: made for other features or classes")
+        inputs = cls._inputs(p, d)
         try:
             label = np.asarray([int(x) for x in d["label"]])
             feature = [int(x) for x in d["feature"]]
@@ -267,7 +291,7 @@ class PostureModel:
             counts[np.arange(len(label)), label] = 1
             return cls(feature, [float(x) for x in d["threshold"]],
                        [int(x) for x in d["left"]], [int(x) for x in d["right"]], counts, [0],
-                       dict(d.get("training", {})), float32_inputs=False)
+                       dict(d.get("training", {})), float32_inputs=False, inputs=inputs)
         except (KeyError, TypeError, ValueError) as e:
             if isinstance(e, PostureModelError):
                 raise
@@ -284,7 +308,7 @@ class PostureModel:
             tree_end = end[np.searchsorted(self.roots, np.arange(n), side="right") - 1]
             inner = self.feature >= 0
             idx = np.arange(n)
-            ok = bool(((self.feature >= -1) & (self.feature < len(FEATURES))).all())
+            ok = bool(((self.feature >= -1) & (self.feature < len(self.inputs))).all())
             # children lie after their node, inside its own tree: no loops, no jumps across
             for c in (self.left, self.right):
                 ok = ok and bool(((c > idx) & (c < tree_end))[inner].all())
@@ -323,6 +347,12 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
+    X = np.asarray(X, dtype=np.float64)
+    widths = {len(FEATURES): FEATURES, len(BASE_FEATURES): BASE_FEATURES}
+    if X.ndim != 2 or X.shape[1] not in widths or len(X) != len(y):
+        raise ValueError(f"posture training: {X.shape} frames of features for {len(y)} "
+                         f"labels; a frame has {len(FEATURES)} features (or the first "
+                         f"{len(BASE_FEATURES)})")
     bad = set(np.unique(y)) - set(POSTURES)
     if bad:
         raise ValueError(f"posture labels not in {POSTURES}: {sorted(bad)}")
@@ -360,7 +390,8 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     return PostureModel(np.concatenate(feature), np.concatenate(threshold),
                         np.concatenate(left), np.concatenate(right), np.concatenate(counts),
                         roots, {"frames": int(len(X)), "trees": trees, "max_depth": max_depth,
-                                "min_leaf": min_leaf, "seed": seed})
+                                "min_leaf": min_leaf, "seed": seed},
+                        inputs=widths[X.shape[1]])
 
 
 #: The mask top (:func:`mask_top`) is this percentile of the person pixels' heights: a robust

@@ -13,6 +13,7 @@ from sim.body import J
 from sim.camera import Camera, Intrinsics
 from sim.pose_eval import _ap, joints_eval
 from sim.posture import (
+    BASE_FEATURES,
     FEATURES,
     POSTURES,
     UPPER_BODY,
@@ -387,13 +388,14 @@ def test_posture_forest_votes_as_scikit_learn_does(tmp_path):
 def test_the_single_trees_json_file_still_loads(tmp_path):
     """The JSON tree shipped until session 23 loads, and predicts by its own rule: the
     feature, unrounded, at most the threshold goes left."""
-    d = {"format": "pcnnpose-posture-tree", "version": 1, "features": list(FEATURES),
+    d = {"format": "pcnnpose-posture-tree", "version": 1, "features": list(BASE_FEATURES),
          "classes": list(POSTURES), "feature": [0, -1, -1], "threshold": [0.1, -2, -2],
          "left": [1, -1, -1], "right": [2, -1, -1],
          "label": [0, POSTURES.index("lying"), POSTURES.index("sitting")], "training": {}}
     p = tmp_path / "old.json"
     p.write_text(json.dumps(d))
     m = PostureModel.load(p)
+    assert m.inputs == BASE_FEATURES
     X = np.zeros((3, len(FEATURES)))
     # just under 0.1, but its float32 (0.1000000015) is above: the old tree's float64 rule
     # sends it left, the forests' float32 rule would not
@@ -402,6 +404,44 @@ def test_the_single_trees_json_file_still_loads(tmp_path):
     # saved as NPZ and loaded again, it keeps its rule
     assert list(PostureModel.load(m.save(tmp_path / "old.npz")).predict(X)) == [
         "lying", "lying", "sitting"]
+
+
+def test_the_change_features_are_each_features_change_since_a_few_frames_back():
+    from sim.posture import CHANGE_FRAMES, features
+    rng = np.random.default_rng(8)
+    w, c = _track(1.0 + 0.3 * rng.uniform(size=12))
+    F = features(w, c, 30.0)
+    n = len(BASE_FEATURES)
+    assert F.shape == (12, len(FEATURES)) and FEATURES[:n] == BASE_FEATURES
+    k = CHANGE_FRAMES + 2
+    assert np.allclose(F[k, n:], F[k, :n] - F[k - CHANGE_FRAMES, :n])
+    assert np.allclose(F[2, n:], F[2, :n] - F[0, :n]) and (F[0, n:] == 0).all()
+    assert np.abs(F[:, FEATURES.index("upper_z_change")]).max() > 0.01
+
+
+def test_a_model_of_the_base_features_reads_the_first_columns(tmp_path):
+    """A forest trained before session 24 reads the 14 base features: it loads, predicts from
+    the first columns of today's features, keeps them through a save, and a node on a later
+    column is refused."""
+    rng = np.random.default_rng(9)
+    X = rng.uniform(0, 2, (300, len(FEATURES)))
+    y = np.where(X[:, FEATURES.index("upper_z")] < 0.6, "lying", "standing")
+    m = train_posture(X[:, :len(BASE_FEATURES)], y, trees=3, min_leaf=5)
+    assert m.inputs == BASE_FEATURES
+    back = PostureModel.load(m.save(tmp_path / "base.npz"))
+    assert back.inputs == BASE_FEATURES and (back.predict(X) == m.predict(X)).all()
+    assert (back.predict(X) == y).mean() > 0.97
+    X2 = X.copy()
+    X2[:, len(BASE_FEATURES):] = -X2[:, len(BASE_FEATURES):]     # later columns: ignored
+    assert (back.predict(X2) == back.predict(X)).all()
+    full = train_posture(X, y, trees=3, min_leaf=5)
+    assert full.inputs == FEATURES
+    bad = _stump(len(BASE_FEATURES) + 2, 0.5, "lying", "standing")
+    bad.inputs = BASE_FEATURES
+    with pytest.raises(PostureModelError, match="inconsistent"):
+        PostureModel.load(bad.save(tmp_path / "bad.npz"))
+    with pytest.raises(ValueError, match="features"):
+        train_posture(X[:, :5], y)
 
 
 def test_no_key_points_means_no_posture():
