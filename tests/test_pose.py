@@ -524,6 +524,7 @@ def test_bad_posture_npz_files(tmp_path, case, message):
 def test_shipped_posture_model_loads():
     m = PostureModel.load()
     assert len(m.feature) > 3 and m.training["frames"] > 1000
+    assert m.inputs == FEATURES and (m.feature >= len(BASE_FEATURES)).any()   # the changes too
 
 
 def test_key_points_of_true_parts_land_near_the_joints():
