@@ -515,14 +515,16 @@ def _train_joints(args):
     clips, held, motion = _unseen_motion_clips(args, "joints")
     t = time.time()
     items = clip_poses(clips, model, progress=True)
-    jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed, alpha=args.alpha)
+    jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed, alpha=args.alpha,
+                      mirror=args.mirror)
     jm.training.update({"data": [str(d) for d in args.data], "clips": len(clips),
                         "parts_model": str(args.model or "shipped"),
                         "held_out_motions": held,
                         "motions": sorted({motion[p] for p in clips.paths}),
                         "seconds": round(time.time() - t, 1)})
     path = jm.save(args.out)
-    print(f"wrote {path}: joint model {'x'.join(map(str, hidden))}, lag {lag}, from "
+    print(f"wrote {path}: joint model {'x'.join(map(str, hidden))}, lag {lag}, "
+          f"{'with' if jm.mirror else 'without'} mirror images, from "
           f"{jm.training['frames']} frames of {len(clips)} training clip(s), "
           f"{jm.training['iterations']} epochs, {jm.training['seconds']} s")
     _write_json(args.json, {"model": str(path), "training": jm.training})
@@ -789,7 +791,7 @@ def _geometry(p):
 
 
 def build_parser():
-    from .joints import ALPHA, HIDDEN
+    from .joints import ALPHA, HIDDEN, MIRROR
     from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF, POSTURE_TREES
     ap = argparse.ArgumentParser(
         prog="pcnnpose",
@@ -963,6 +965,10 @@ def build_parser():
                    "since this many frames back (default 0: none)")
     p.add_argument("--alpha", type=float, default=ALPHA, help="joints: the MLP's L2 penalty "
                    f"(default {ALPHA})")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=MIRROR,
+                   help="joints: train on each frame and its left-right mirror image too, and "
+                   "average each frame's joints with its mirror image's (default: "
+                   f"{'on' if MIRROR else 'off'})")
     p.add_argument("--all-motions", action="store_true", help="train on every training clip, "
                    "also those performing a mocap motion of a test split of --data (by "
                    "default they are left out, so that every test split holds unseen motions)")

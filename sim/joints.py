@@ -34,10 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from golden.tree import N_PARTS
+from golden.tree import N_PARTS, PART_NAMES
 
 __all__ = ["JointModel", "JointModelError", "features", "train_joints", "default_joint_path",
-           "training_rows", "motion_of", "test_motions", "MIN_POINTS", "HIDDEN", "LAG", "ALPHA"]
+           "training_rows", "mirror_rows", "motion_of", "test_motions", "MIN_POINTS", "HIDDEN",
+           "LAG", "ALPHA", "MIRROR"]
 
 #: A frame needs this many key points for the joint model; fewer: no joints.
 MIN_POINTS = 3
@@ -46,6 +47,13 @@ MIN_POINTS = 3
 HIDDEN = (1024, 512)
 LAG = 0
 ALPHA = 0.01                 # the MLP's L2 penalty
+#: Train on every frame and its mirror image, and predict the mean of a frame's joints and its
+#: mirror image's joints mirrored back (``train --task joints --mirror``; off for the shipped
+#: model, which was trained without: docs/keypoints.md 2b).
+MIRROR = False
+#: Each part's (and joint's) mirror image: left and right swapped.
+SWAP = np.array([PART_NAMES.index(n.replace("l_", "#").replace("r_", "l_").replace("#", "r_"))
+                 for n in PART_NAMES])
 #: Training sets of at least this many frames stop when a held-out tenth stops improving.
 EARLY_STOP_FRAMES = 200
 
@@ -114,10 +122,37 @@ def features(world, conf, lag=0):
     return x, ref, have.sum(axis=1)
 
 
+def mirror_rows(x=None, y=None):
+    """The mirror image (world X negated: the plane through the camera's optical axis and the
+    vertical) of feature rows ``x`` (n, F; any lag blocks too) and of target rows ``y`` (n,
+    3 * N_PARTS): left and right parts swapped, X components negated. ``None`` stays None."""
+    block = 5 * N_PARTS + 1
+    if x is not None:
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] % block:
+            raise ValueError(f"mirror_rows: feature rows {x.shape} are not (n, k * {block})")
+        parts = []
+        for b in range(x.shape[1] // block):
+            xb = x[:, b * block:(b + 1) * block]
+            rel = xb[:, :3 * N_PARTS].reshape(-1, N_PARTS, 3)[:, SWAP] * (-1.0, 1.0, 1.0)
+            parts += [rel.reshape(len(x), -1), xb[:, 3 * N_PARTS:4 * N_PARTS][:, SWAP],
+                      xb[:, 4 * N_PARTS:5 * N_PARTS][:, SWAP], xb[:, 5 * N_PARTS:]]
+        x = np.concatenate(parts, axis=1)
+    if y is not None:
+        y = np.asarray(y, dtype=np.float64)
+        if y.ndim != 2 or y.shape[1] != 3 * N_PARTS:
+            raise ValueError(f"mirror_rows: target rows {y.shape} are not (n, {3 * N_PARTS})")
+        y = (y.reshape(-1, N_PARTS, 3)[:, SWAP] * (-1.0, 1.0, 1.0)).reshape(len(y), -1)
+    return x, y
+
+
 @dataclass
 class JointModel:
     """Standardisation (``mean``, ``scale``) and the perceptron's layers (``weights[i]``
-    (in, out), ``biases[i]`` (out,); ReLU between them, none after the last)."""
+    (in, out), ``biases[i]`` (out,); ReLU between them, none after the last). With ``mirror``
+    a frame's joints are the mean of the perceptron's output and its output on the frame's
+    mirror image, mirrored back (:func:`mirror_rows`), so a mirrored frame gets mirrored
+    joints."""
 
     mean: np.ndarray
     scale: np.ndarray
@@ -125,6 +160,7 @@ class JointModel:
     biases: list
     lag: int = 0
     training: dict = field(default_factory=dict)
+    mirror: bool = False
 
     FORMAT = "pcnnpose-joint-mlp"
 
@@ -136,14 +172,20 @@ class JointModel:
         """(T, 15, 3) world joints of a clip's frames (consecutive: ``lag`` looks back), NaN in
         frames with fewer than :data:`MIN_POINTS` key points."""
         x, ref, n = features(world, conf, self.lag)
+        h = self._forward(x)
+        if self.mirror:
+            h = 0.5 * (h + mirror_rows(y=self._forward(mirror_rows(x)[0]))[1])
+        out = h.reshape(len(x), N_PARTS, 3) + ref[:, None]
+        out[n < MIN_POINTS] = np.nan
+        return out
+
+    def _forward(self, x):
         h = (x - self.mean) / self.scale
         for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
             h = h @ wt + b
             if i < len(self.weights) - 1:
                 h = np.maximum(h, 0.0)
-        out = h.reshape(len(x), N_PARTS, 3) + ref[:, None]
-        out[n < MIN_POINTS] = np.nan
-        return out
+        return h
 
     def predict_camera(self, world, conf, camera):
         """The same joints in camera coordinates (``camera``: ``sim.camera.Camera``)."""
@@ -154,7 +196,8 @@ class JointModel:
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": self.FORMAT, "version": 1, "parts": N_PARTS, "lag": self.lag,
-                "layers": len(self.weights), "training": self.training}
+                "layers": len(self.weights), "mirror": bool(self.mirror),
+                "training": self.training}
         arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
                   "mean": self.mean.astype(np.float32), "scale": self.scale.astype(np.float32)}
         for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
@@ -187,12 +230,15 @@ class JointModel:
             raise JointModelError(f"joint model {p}: not a {cls.FORMAT} file")
         if meta.get("version") != 1 or meta.get("parts") != N_PARTS:
             raise JointModelError(f"joint model {p}: made for another version or part set")
+        if not isinstance(meta.get("mirror", False), bool):
+            raise JointModelError(f"joint model {p}: 'mirror' is not true or false")
         try:
             layers = int(meta["layers"])
             m = cls(arrays["mean"].astype(np.float64), arrays["scale"].astype(np.float64),
                     [arrays[f"w{i}"].astype(np.float64) for i in range(layers)],
                     [arrays[f"b{i}"].astype(np.float64) for i in range(layers)],
-                    int(meta["lag"]), dict(meta.get("training", {})))
+                    int(meta["lag"]), dict(meta.get("training", {})),
+                    meta.get("mirror", False))
         except (KeyError, TypeError, ValueError) as e:
             raise JointModelError(f"joint model {p}: missing or bad field ({e})") from None
         m._check(p)
@@ -233,13 +279,20 @@ def training_rows(items, lag=LAG):
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPHA):
-    """Learn the joint model on the training frames of ``items`` [(ClipTruth, ClipPose)]."""
+def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPHA,
+                 mirror=MIRROR):
+    """Learn the joint model on the training frames of ``items`` [(ClipTruth, ClipPose)]; with
+    ``mirror`` on each frame and its mirror image (:func:`mirror_rows`), the model then
+    averaging over the two (:class:`JointModel`)."""
     import warnings
 
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPRegressor
     x, y = training_rows(items, lag)
+    frames = len(x)
+    if mirror:
+        xm, ym = mirror_rows(x, y)
+        x, y = np.concatenate([x, xm]), np.concatenate([y, ym])
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
@@ -255,5 +308,6 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
 
     return JointModel(f32(mean), f32(scale), [f32(w) for w in mlp.coefs_],
                       [f32(b) for b in mlp.intercepts_], int(lag),
-                      {"frames": int(len(x)), "hidden": list(hidden), "seed": seed,
-                       "iterations": int(mlp.n_iter_), "alpha": alpha})
+                      {"frames": int(frames), "hidden": list(hidden), "seed": seed,
+                       "iterations": int(mlp.n_iter_), "alpha": alpha, "mirror": bool(mirror)},
+                      bool(mirror))

@@ -7,7 +7,15 @@ import pytest
 
 from golden.tree import N_PARTS
 from sim.camera import Camera, Intrinsics
-from sim.joints import MIN_POINTS, JointModel, JointModelError, features, train_joints
+from sim.joints import (
+    MIN_POINTS,
+    SWAP,
+    JointModel,
+    JointModelError,
+    features,
+    mirror_rows,
+    train_joints,
+)
 from sim.pose_eval import ClipPose, ClipTruth, joints_eval, with_joints
 
 
@@ -87,12 +95,65 @@ def test_the_model_learns_to_undo_a_bias_of_the_key_points():
     offset = rng.normal(scale=0.15, size=(N_PARTS, 3))
     train = _items(rng, 30, offset)
     test = _items(rng, 6, offset)
-    jm = train_joints(train, hidden=(32,), seed=0)
+    jm = train_joints(train, hidden=(32,), seed=0, mirror=False)   # a bias of one side
     with_joints(test, jm)
     raw = joints_eval(test, "kp")["mean_error_m"]
     got = joints_eval(test, "joints")
     assert raw > 0.15 and got["mean_error_m"] < 0.5 * raw
     assert got["coverage"] == 1.0
+
+
+def _mirror_world(world):
+    return world[:, SWAP] * (-1.0, 1.0, 1.0)
+
+
+def test_mirror_rows_are_the_features_of_the_mirror_image():
+    rng = np.random.default_rng(5)
+    world = rng.normal(size=(6, N_PARTS, 3))
+    world[2, 7] = np.nan                       # l_hand missing in one frame
+    conf = rng.uniform(300, 900, size=(6, N_PARTS))
+    for lag in (0, 2):
+        x, _, _ = features(world, conf, lag)
+        xm, _, _ = features(_mirror_world(world), conf[:, SWAP], lag)
+        assert np.allclose(mirror_rows(x)[0], xm, rtol=0, atol=1e-12)
+        assert np.allclose(mirror_rows(mirror_rows(x)[0])[0], x, rtol=0, atol=1e-12)
+    y = rng.normal(size=(6, 3 * N_PARTS))
+    ym = mirror_rows(y=y)[1].reshape(6, N_PARTS, 3)
+    assert (ym == _mirror_world(y.reshape(6, N_PARTS, 3))).all()
+    assert ym[0, 7].tolist() == [-y[0, 3 * 8], y[0, 3 * 8 + 1], y[0, 3 * 8 + 2]]   # r_hand
+    with pytest.raises(ValueError, match="not"):
+        mirror_rows(np.zeros((2, 5 * N_PARTS)))
+    with pytest.raises(ValueError, match="not"):
+        mirror_rows(y=np.zeros((2, 3 * N_PARTS + 1)))
+
+
+def test_a_mirror_model_gives_a_mirrored_frame_mirrored_joints(tmp_path):
+    rng = np.random.default_rng(6)
+    items = _items(rng, 3, np.zeros((N_PARTS, 3)))
+    jm = train_joints(items, hidden=(16,), seed=0, max_iter=5, mirror=True)
+    assert jm.mirror and jm.training["mirror"]
+    pose = items[0][1]
+    world, conf = pose.world.copy(), pose.conf
+    world[:, 0, 0] += 0.4                     # not a symmetric frame
+    a = jm.predict_world(world, conf)
+    b = jm.predict_world(_mirror_world(world), conf[:, SWAP])
+    assert np.allclose(b, _mirror_world(a), rtol=0, atol=1e-9)
+    back = JointModel.load(jm.save(tmp_path / "m.npz"))
+    assert back.mirror and (back.predict_world(world, conf) == a).all()
+    back.mirror = False                       # the same perceptron without the mirror mean
+    b = back.predict_world(_mirror_world(world), conf[:, SWAP])
+    assert not np.allclose(b, _mirror_world(back.predict_world(world, conf)), atol=1e-3)
+
+
+def test_a_mirror_model_learns_a_bias_both_sides_share():
+    rng = np.random.default_rng(7)
+    offset = rng.normal(scale=0.15, size=(N_PARTS, 3))
+    offset = 0.5 * (offset + offset[SWAP] * (-1.0, 1.0, 1.0))      # its own mirror image
+    train = _items(rng, 30, offset)
+    test = _items(rng, 6, offset)
+    with_joints(test, train_joints(train, hidden=(32,), seed=0, mirror=True))
+    raw = joints_eval(test, "kp")["mean_error_m"]
+    assert raw > 0.1 and joints_eval(test, "joints")["mean_error_m"] < 0.5 * raw
 
 
 def test_frames_with_too_few_key_points_get_no_joints():
@@ -128,7 +189,8 @@ def test_the_shipped_model_loads():
 
 def _corrupt(tmp_path, **change):
     rng = np.random.default_rng(4)
-    jm = train_joints(_items(rng, 2, np.zeros((N_PARTS, 3))), hidden=(4,), seed=0, max_iter=2)
+    jm = train_joints(_items(rng, 2, np.zeros((N_PARTS, 3))), hidden=(4,), seed=0, max_iter=2,
+                      mirror=True)
     p = jm.save(tmp_path / "ok.npz")
     with np.load(p) as z:
         arrays = {k: z[k] for k in z.files}
@@ -159,6 +221,14 @@ def test_bad_model_files_are_refused_with_a_reason(tmp_path):
         JointModel.load(_corrupt(tmp_path, w0=np.full((5 * N_PARTS + 1, 4), np.nan, np.float32)))
     with pytest.raises(JointModelError, match="missing"):
         JointModel.load(_drop(tmp_path, "w1"))
+    meta = json.loads(bytes(np.load(_corrupt(tmp_path))["meta"]).decode())
+    with pytest.raises(JointModelError, match="'mirror' is not"):
+        JointModel.load(_corrupt(tmp_path, meta=np.frombuffer(
+            json.dumps(dict(meta, mirror="yes")).encode(), np.uint8)))
+    del meta["mirror"]                         # a file from before session 24: no mirror mean
+    old = JointModel.load(_corrupt(tmp_path, meta=np.frombuffer(json.dumps(meta).encode(),
+                                                                  np.uint8)))
+    assert old.mirror is False
 
 
 def _drop(tmp_path, key):
