@@ -134,16 +134,21 @@ def mirror_rows(x=None, y=None):
         parts = []
         for b in range(x.shape[1] // block):
             xb = x[:, b * block:(b + 1) * block]
-            rel = xb[:, :3 * N_PARTS].reshape(-1, N_PARTS, 3)[:, SWAP] * (-1.0, 1.0, 1.0)
-            parts += [rel.reshape(len(x), -1), xb[:, 3 * N_PARTS:4 * N_PARTS][:, SWAP],
+            parts += [_mirror_points(xb[:, :3 * N_PARTS]), xb[:, 3 * N_PARTS:4 * N_PARTS][:, SWAP],
                       xb[:, 4 * N_PARTS:5 * N_PARTS][:, SWAP], xb[:, 5 * N_PARTS:]]
         x = np.concatenate(parts, axis=1)
     if y is not None:
         y = np.asarray(y, dtype=np.float64)
         if y.ndim != 2 or y.shape[1] != 3 * N_PARTS:
             raise ValueError(f"mirror_rows: target rows {y.shape} are not (n, {3 * N_PARTS})")
-        y = (y.reshape(-1, N_PARTS, 3)[:, SWAP] * (-1.0, 1.0, 1.0)).reshape(len(y), -1)
+        y = _mirror_points(y)
     return x, y
+
+
+def _mirror_points(a):
+    """Rows of N_PARTS points (x, y, z), flattened (n, 3 * N_PARTS): left and right swapped,
+    X negated."""
+    return (a.reshape(len(a), N_PARTS, 3)[:, SWAP] * (-1.0, 1.0, 1.0)).reshape(len(a), -1)
 
 
 @dataclass
