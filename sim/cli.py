@@ -499,6 +499,27 @@ def _train_posture(args):
     return 0
 
 
+def _combine_joints(args):
+    from .joints import JointEnsemble, JointModel, JointModelError
+    if args.data:
+        raise UsageError("--combine trains nothing: leave out --data")
+    if len(args.combine) < 2:
+        raise UsageError("--combine needs two or more joint models")
+    if Path(args.out).suffix.lower() != ".npz":
+        raise UsageError(f"--out {args.out}: a joint model is an NPZ file (give J.npz)")
+    try:
+        ens = JointEnsemble([JointModel.load(m) for m in args.combine])
+    except JointModelError as e:
+        raise UsageError(str(e)) from None
+    path = ens.save(args.out)
+    print(f"wrote {path}: joint model averaging {len(ens.members)} perceptrons ("
+          + ", ".join(f"{'x'.join(map(str, m.training.get('hidden', ['?'])))}"
+                      f"{' with mirror images' if m.mirror else ''}" for m in ens.members)
+          + f") from {', '.join(args.combine)}")
+    _write_json(args.json, {"model": str(path), "training": ens.training})
+    return 0
+
+
 def _train_joints(args):
     from .joints import HIDDEN, LAG, train_joints
     from .pose_eval import clip_poses
@@ -516,7 +537,7 @@ def _train_joints(args):
     t = time.time()
     items = clip_poses(clips, model, progress=True)
     jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed, alpha=args.alpha,
-                      mirror=args.mirror)
+                      mirror=args.mirror, log=lambda line: print(line, flush=True))
     jm.training.update({"data": [str(d) for d in args.data], "clips": len(clips),
                         "parts_model": str(args.model or "shipped"),
                         "held_out_motions": held,
@@ -545,6 +566,12 @@ def cmd_train(args):
     from golden.tree import MAX_LAYERS
 
     from .parts_eval import part_frames, train_model
+    if args.combine is not None and args.task != "joints":
+        raise UsageError("--combine combines joint models: give it with --task joints")
+    if args.task == "joints" and args.combine is not None:
+        return _combine_joints(args)
+    if not args.data:
+        raise UsageError("train needs --data DIR [DIR ...]")
     if args.task == "posture":
         return _train_posture(args)
     if args.task == "joints":
@@ -937,8 +964,9 @@ def build_parser():
 
     p = sub.add_parser("train", help="train the body-part tree (or the posture forest, or the "
                        "joint model) on a rendered dataset's training split")
-    p.add_argument("--data", required=True, nargs="+", metavar="DIR", help="folder(s) of "
-                   "clips (pcnnpose render --preset paper); their training splits are used")
+    p.add_argument("--data", nargs="+", metavar="DIR", help="folder(s) of clips (pcnnpose "
+                   "render --preset paper); their training splits are used (required but with "
+                   "--combine)")
     p.add_argument("--out", required=True, help="model file to write (parts: JSON; posture "
                    "and joints: NPZ)")
     p.add_argument("--task", choices=["parts", "posture", "joints"], default="parts",
@@ -969,6 +997,9 @@ def build_parser():
                    help="joints: train on each frame and its left-right mirror image too, and "
                    "average each frame's joints with its mirror image's (default: "
                    f"{'on' if MIRROR else 'off'})")
+    p.add_argument("--combine", nargs="+", default=None, metavar="M", help="joints: train "
+                   "nothing; write one model that averages the joints of the joint models M "
+                   "(two or more, e.g. two fits with and without --mirror)")
     p.add_argument("--all-motions", action="store_true", help="train on every training clip, "
                    "also those performing a mocap motion of a test split of --data (by "
                    "default they are left out, so that every test split holds unseen motions)")

@@ -4,8 +4,10 @@ The chip reports, per part, the weighted centroid of the pixels the tree gave th
 (``golden.keypoints.key_points``). Where the tree mislabels, a centroid is pulled toward the
 parts around it (a hand's toward the elbow and torso). The joint model learns how the fifteen
 centroids of one frame sit relative to the true joints, on the training splits' frames only,
-and predicts every joint from all of them: a small multilayer perceptron (two ReLU layers),
-evaluated here in NumPy from the weights in ``golden/models/joints.npz``.
+and predicts every joint from all of them: a multilayer perceptron (two ReLU layers),
+evaluated here in NumPy from the weights in ``golden/models/joints.npz``. Since session 25 that
+file holds two perceptrons whose joints are averaged (:class:`JointEnsemble`), one of them
+trained on mirror images too.
 
 * Input (:func:`features`), per frame, in world coordinates (Z up, floor at 0: the camera
   mounting removes the camera's tilt): each key point relative to the confidence-weighted mean
@@ -36,9 +38,9 @@ import numpy as np
 
 from golden.tree import N_PARTS, PART_NAMES
 
-__all__ = ["JointModel", "JointModelError", "features", "train_joints", "default_joint_path",
-           "training_rows", "mirror_rows", "motion_of", "test_motions", "MIN_POINTS", "HIDDEN",
-           "LAG", "ALPHA", "MIRROR"]
+__all__ = ["JointModel", "JointEnsemble", "JointModelError", "features", "train_joints",
+           "default_joint_path", "training_rows", "mirror_rows", "motion_of", "test_motions",
+           "MIN_POINTS", "HIDDEN", "LAG", "ALPHA", "MIRROR"]
 
 #: A frame needs this many key points for the joint model; fewer: no joints.
 MIN_POINTS = 3
@@ -198,39 +200,20 @@ class JointModel:
         return camera.world_to_camera(out.reshape(-1, 3)).reshape(out.shape)
 
     def save(self, path):
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"format": self.FORMAT, "version": 1, "parts": N_PARTS, "lag": self.lag,
-                "layers": len(self.weights), "mirror": bool(self.mirror),
-                "training": self.training}
-        arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
-                  "mean": self.mean.astype(np.float32), "scale": self.scale.astype(np.float32)}
-        for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
-            arrays[f"w{i}"] = np.asarray(wt, dtype=np.float32)
-            arrays[f"b{i}"] = np.asarray(b, dtype=np.float32)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **arrays)
-        p.write_bytes(buf.getvalue())
-        return p
+        return _write_npz(path, self._meta(), self._arrays())
 
     @classmethod
     def load(cls, path=None):
+        """The joint model in ``path`` (default: the shipped one); a file of several
+        perceptrons (:class:`JointEnsemble`, ``train --task joints --combine``) loads as one."""
         p = Path(path) if path is not None else default_joint_path()
-        try:
-            with open(p, "rb") as fh:                 # closed whatever np.load makes of it
-                z = np.load(fh, allow_pickle=False)
-                if not hasattr(z, "files"):           # a single .npy array
-                    raise ValueError("one array, not an archive")
-                arrays = {k: z[k] for k in z.files}
-        except OSError as e:
-            raise JointModelError(f"joint model {p}: cannot read "
-                                  f"({getattr(e, 'strerror', None) or e})") from None
-        except (ValueError, zipfile.BadZipFile, EOFError) as e:
-            raise JointModelError(f"joint model {p}: not an NPZ file ({e})") from None
-        try:
-            meta = json.loads(bytes(arrays["meta"].astype(np.uint8)).decode())
-        except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
-            raise JointModelError(f"joint model {p}: not a {cls.FORMAT} file") from None
+        arrays, meta = _read_npz(p)
+        if isinstance(meta, dict) and meta.get("format") == JointEnsemble.FORMAT:
+            return JointEnsemble._from(arrays, meta, p)
+        return cls._from(arrays, meta, p)
+
+    @classmethod
+    def _from(cls, arrays, meta, p, prefix=""):
         if not isinstance(meta, dict) or meta.get("format") != cls.FORMAT:
             raise JointModelError(f"joint model {p}: not a {cls.FORMAT} file")
         if meta.get("version") != 1 or meta.get("parts") != N_PARTS:
@@ -239,15 +222,28 @@ class JointModel:
             raise JointModelError(f"joint model {p}: 'mirror' is not true or false")
         try:
             layers = int(meta["layers"])
-            m = cls(arrays["mean"].astype(np.float64), arrays["scale"].astype(np.float64),
-                    [arrays[f"w{i}"].astype(np.float64) for i in range(layers)],
-                    [arrays[f"b{i}"].astype(np.float64) for i in range(layers)],
-                    int(meta["lag"]), dict(meta.get("training", {})),
-                    meta.get("mirror", False))
+            a = {k: arrays[prefix + k].astype(np.float64) for k in
+                 ["mean", "scale"] + [f"{c}{i}" for i in range(layers) for c in "wb"]}
+            m = cls(a["mean"], a["scale"], [a[f"w{i}"] for i in range(layers)],
+                    [a[f"b{i}"] for i in range(layers)], int(meta["lag"]),
+                    dict(meta.get("training", {})), meta.get("mirror", False))
         except (KeyError, TypeError, ValueError) as e:
             raise JointModelError(f"joint model {p}: missing or bad field ({e})") from None
         m._check(p)
         return m
+
+    def _meta(self):
+        return {"format": self.FORMAT, "version": 1, "parts": N_PARTS, "lag": self.lag,
+                "layers": len(self.weights), "mirror": bool(self.mirror),
+                "training": self.training}
+
+    def _arrays(self, prefix=""):
+        arrays = {prefix + "mean": self.mean.astype(np.float32),
+                  prefix + "scale": self.scale.astype(np.float32)}
+        for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
+            arrays[f"{prefix}w{i}"] = np.asarray(wt, dtype=np.float32)
+            arrays[f"{prefix}b{i}"] = np.asarray(b, dtype=np.float32)
+        return arrays
 
     def _check(self, p):
         width = self.n_inputs
@@ -264,49 +260,202 @@ class JointModel:
             raise JointModelError(f"joint model {p}: non-finite weights or a zero scale")
 
 
+def _write_npz(path, meta, arrays):
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays}
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    p.write_bytes(buf.getvalue())
+    return p
+
+
+def _read_npz(p):
+    """``(arrays, meta)`` of a joint-model file; :class:`JointModelError` if it is not one."""
+    try:
+        with open(p, "rb") as fh:                 # closed whatever np.load makes of it
+            z = np.load(fh, allow_pickle=False)
+            if not hasattr(z, "files"):           # a single .npy array
+                raise ValueError("one array, not an archive")
+            arrays = {k: z[k] for k in z.files}
+    except OSError as e:
+        raise JointModelError(f"joint model {p}: cannot read "
+                              f"({getattr(e, 'strerror', None) or e})") from None
+    except (ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise JointModelError(f"joint model {p}: not an NPZ file ({e})") from None
+    try:
+        meta = json.loads(bytes(arrays["meta"].astype(np.uint8)).decode())
+    except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+        raise JointModelError(f"joint model {p}: not a {JointModel.FORMAT} file") from None
+    return arrays, meta
+
+
+@dataclass
+class JointEnsemble:
+    """Several joint models (:class:`JointModel`) whose joints are averaged: perceptrons
+    trained apart err apart (docs/keypoints.md 2b). ``training`` holds each member's record
+    and every motion any of them learned from (``motions``: what ``eval`` counts as seen)."""
+
+    members: list
+
+    FORMAT = "pcnnpose-joint-ensemble"
+
+    def __post_init__(self):
+        flat = []
+        for m in self.members:
+            flat.extend(m.members if isinstance(m, JointEnsemble) else [m])
+        if len(flat) < 2:
+            raise ValueError("a joint ensemble needs at least two models")
+        self.members = flat
+
+    @property
+    def training(self):
+        motions = sorted({v for m in self.members for v in m.training.get("motions", ())})
+        return {"members": [m.training for m in self.members], "motions": motions}
+
+    def predict_world(self, world, conf):
+        """The members' :meth:`JointModel.predict_world`, averaged."""
+        return np.mean([m.predict_world(world, conf) for m in self.members], axis=0)
+
+    predict_camera = JointModel.predict_camera
+
+    def save(self, path):
+        arrays = {}
+        for k, m in enumerate(self.members):
+            arrays.update(m._arrays(f"m{k}_"))
+        return _write_npz(path, {"format": self.FORMAT, "version": 1, "parts": N_PARTS,
+                                 "members": [m._meta() for m in self.members]}, arrays)
+
+    @classmethod
+    def _from(cls, arrays, meta, p):
+        if meta.get("version") != 1 or meta.get("parts") != N_PARTS:
+            raise JointModelError(f"joint model {p}: made for another version or part set")
+        members = meta.get("members")
+        if not isinstance(members, list) or len(members) < 2:
+            raise JointModelError(f"joint model {p}: an ensemble needs a list of two or more "
+                                  "members")
+        return cls([JointModel._from(arrays, m, p, f"m{k}_") for k, m in enumerate(members)])
+
+
 def training_rows(items, lag=LAG):
     """``(X, Y)`` of every frame of ``items`` [(ClipTruth, ClipPose)] with at least
     :data:`MIN_POINTS` key points: inputs, and the true joints relative to the key points'
     mean, in world coordinates (the clips' own camera mountings)."""
-    xs, ys = [], []
-    for clip, pose in items:
-        if clip.joints is None:
-            raise ValueError(f"{pose.name}: joint training needs clips with joints")
-        if pose.camera is None:
-            raise ValueError(f"{pose.name}: no camera mounting on the key points")
-        x, ref, n = features(pose.world, pose.conf, lag)
-        truth = pose.camera.camera_to_world(np.asarray(clip.joints, dtype=np.float64))
-        ok = n >= MIN_POINTS
-        xs.append(x[ok])
-        ys.append((truth[ok] - ref[ok][:, None]).reshape(-1, 3 * N_PARTS))
-    if not xs or sum(len(x) for x in xs) == 0:
+    return _joined([_clip_rows(clip, pose, lag) for clip, pose in items])
+
+
+def _joined(rows):
+    """Per-clip rows [(x, y)] (:func:`_clip_rows`) as one ``(X, Y)``."""
+    if not rows or sum(len(x) for x, _ in rows) == 0:
         raise ValueError("joint training: no frame with key points")
-    return np.concatenate(xs), np.concatenate(ys)
+    return np.concatenate([x for x, _ in rows]), np.concatenate([y for _, y in rows])
+
+
+def _clip_rows(clip, pose, lag):
+    """One clip's training rows (:func:`training_rows`); none where no frame has enough key
+    points."""
+    if clip.joints is None:
+        raise ValueError(f"{pose.name}: joint training needs clips with joints")
+    if pose.camera is None:
+        raise ValueError(f"{pose.name}: no camera mounting on the key points")
+    x, ref, n = features(pose.world, pose.conf, lag)
+    truth = pose.camera.camera_to_world(np.asarray(clip.joints, dtype=np.float64))
+    ok = n >= MIN_POINTS
+    return x[ok], (truth[ok] - ref[ok][:, None]).reshape(-1, 3 * N_PARTS)
+
+
+def _with_mirror(x, y):
+    """Rows ``x, y`` and their mirror images (:func:`mirror_rows`), one after the other."""
+    xm, ym = mirror_rows(x, y)
+    return np.concatenate([x, xm]), np.concatenate([y, ym])
+
+
+def _clip_holdout(rows, seed):
+    """``(x, y, x_held, y_held)``: per-clip training rows [(x, y)] (:func:`_clip_rows`) split
+    by clip, a random tenth of the clips that have rows (at least one) held out for early
+    stopping; ``None`` where fewer than two clips have rows."""
+    rows = [r for r in rows if len(r[0])]
+    if len(rows) < 2:
+        return None
+    order = np.random.default_rng(seed).permutation(len(rows))
+    n = max(1, len(rows) // 10)
+
+    def cat(idx, k):
+        return np.concatenate([rows[i][k] for i in idx])
+    return cat(order[n:], 0), cat(order[n:], 1), cat(order[:n], 0), cat(order[:n], 1)
+
+
+def _fit_held_out(mlp, x, y, xv, yv, max_iter, patience=10, tol=1e-4, log=None):
+    """Fit ``mlp`` one epoch at a time (``partial_fit``) and keep the weights of the epoch that
+    scored best (R^2) on the held-out rows; stop once ``patience`` epochs in a row did not beat
+    the best by ``tol`` (scikit-learn's own early-stopping rule, on rows chosen here).
+    ``log``: called with a line per epoch."""
+    import time
+    t0 = time.time()
+    best, best_epoch, since, scores = -np.inf, 0, 0, []
+    coefs = intercepts = None
+    for epoch in range(1, max_iter + 1):
+        mlp.partial_fit(x, y)
+        score = float(mlp.score(xv, yv))
+        scores.append(score)
+        since = since + 1 if score < best + tol else 0
+        if score > best:
+            best, best_epoch = score, epoch
+            coefs = [w.copy() for w in mlp.coefs_]
+            intercepts = [b.copy() for b in mlp.intercepts_]
+        if log is not None:
+            log(f"joint model epoch {epoch}: held-out R^2 {score:.5f} (best {best:.5f}, epoch "
+                f"{best_epoch}), {time.time() - t0:.0f} s")
+        if since > patience:
+            break
+    mlp.coefs_, mlp.intercepts_ = coefs, intercepts
+    return {"held_out": "clips", "epochs": len(scores), "best_epoch": best_epoch,
+            "held_out_r2": [round(v, 5) for v in scores]}
 
 
 def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPHA,
-                 mirror=MIRROR):
+                 mirror=MIRROR, log=None):
     """Learn the joint model on the training frames of ``items`` [(ClipTruth, ClipPose)]; with
     ``mirror`` on each frame and its mirror image (:func:`mirror_rows`), the model then
-    averaging over the two (:class:`JointModel`)."""
+    averaging over the two (:class:`JointModel`).
+
+    Early stopping (training sets of :data:`EARLY_STOP_FRAMES` frames or more): without
+    ``mirror``, scikit-learn's own, on a random tenth of the frames (how the shipped model was
+    trained). With ``mirror`` the held-out tenth is whole clips, each with its mirror images
+    (:func:`_clip_holdout`): a random tenth of the frames would hold the mirror twins and the
+    neighbours of training frames and judge memory; ``log`` (e.g. ``print``) then gets a line
+    per epoch."""
     import warnings
 
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPRegressor
-    x, y = training_rows(items, lag)
+    rows = [_clip_rows(clip, pose, lag) for clip, pose in items]
+    x, y = _joined(rows)
     frames = len(x)
+    held = None
     if mirror:
-        xm, ym = mirror_rows(x, y)
-        x, y = np.concatenate([x, xm]), np.concatenate([y, ym])
+        held = _clip_holdout(rows, seed) if frames >= EARLY_STOP_FRAMES else None
+        if held is not None:
+            x, y, xv, yv = held
+        x, y = _with_mirror(x, y)
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
-    # early stopping holds out a tenth of the frames: only where that is enough to judge by
+    # scikit-learn's early stopping (no mirror) holds out a tenth of the frames: only where
+    # that is enough to judge by
     mlp = MLPRegressor(hidden_layer_sizes=tuple(hidden), alpha=alpha, max_iter=max_iter,
-                       early_stopping=len(x) >= EARLY_STOP_FRAMES, random_state=seed)
+                       early_stopping=not mirror and len(x) >= EARLY_STOP_FRAMES,
+                       random_state=seed)
+    extra = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        mlp.fit((x - mean) / scale, y)
+        if held is None:
+            mlp.fit((x - mean) / scale, y)
+        else:
+            xv, yv = _with_mirror(xv, yv)
+            extra = _fit_held_out(mlp, (x - mean) / scale, y, (xv - mean) / scale, yv, max_iter,
+                                  log=log)
+            extra["held_out_frames"] = int(len(held[2]))
 
     def f32(a):                                    # the precision the file keeps
         return np.asarray(a, dtype=np.float32).astype(np.float64)
@@ -314,5 +463,6 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
     return JointModel(f32(mean), f32(scale), [f32(w) for w in mlp.coefs_],
                       [f32(b) for b in mlp.intercepts_], int(lag),
                       {"frames": int(frames), "hidden": list(hidden), "seed": seed,
-                       "iterations": int(mlp.n_iter_), "alpha": alpha, "mirror": bool(mirror)},
+                       "iterations": int(extra.pop("epochs", mlp.n_iter_)), "alpha": alpha,
+                       "mirror": bool(mirror), **extra},
                       bool(mirror))

@@ -125,6 +125,14 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     m = json.loads((tmp_path / "m.json").read_text())
     assert m["joint_model"] == str(jm) and m["key_points"] == j["key_points"]
     assert m["mean_error_m"] != j["mean_error_m"]
+    # two models combined: the mean of their joints (the same model twice: its own)
+    ens = tmp_path / "e.npz"
+    assert main(["train", "--task", "joints", "--combine", str(jm), str(jm), "--out",
+                 str(ens)]) == 0
+    assert main(["eval", "--task", "joints", "--data", str(data), "--joint-model", str(ens),
+                 "--json", str(tmp_path / "e.json")]) == 0
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert (e["map_10cm"], e["mean_error_m"]) == (m["map_10cm"], m["mean_error_m"])
     # the test clip's mocap motion is kept out of the joint model's training, and scored apart
     from sim.dataset import clip_header
     from sim.evaluate import clip_paths
@@ -306,6 +314,15 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "--hidden"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--lag", "-1"],
      "--lag"),
+    (["train", "--task", "joints", "--out", "/tmp/j.npz"], "needs --data"),
+    (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "a.npz"],
+     "two or more"),
+    (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--combine", "a.npz",
+      "b.npz"], "leave out --data"),
+    (["train", "--task", "posture", "--out", "/tmp/j.npz", "--combine", "a.npz", "b.npz"],
+     "--task joints"),
+    (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "/nonexistent.npz",
+      "/nonexistent.npz"], "cannot read"),
 ])
 def test_eval_bad_usage(argv, message, capsys):
     assert main(argv) == 2

@@ -10,6 +10,7 @@ from sim.camera import Camera, Intrinsics
 from sim.joints import (
     MIN_POINTS,
     SWAP,
+    JointEnsemble,
     JointModel,
     JointModelError,
     features,
@@ -183,8 +184,57 @@ def test_a_saved_model_loads_to_the_same_predictions(tmp_path):
 
 
 def test_the_shipped_model_loads():
-    jm = JointModel.load()
-    assert jm.training["frames"] > 10000 and len(jm.weights) >= 2
+    jm = JointModel.load()              # since session 25 the mean of two perceptrons
+    assert isinstance(jm, JointEnsemble) and [m.mirror for m in jm.members] == [False, True]
+    assert all(m.training["frames"] > 10000 and len(m.weights) >= 2 for m in jm.members)
+    assert set(jm.training["motions"]) == set(jm.members[0].training["motions"])
+
+
+def test_an_ensemble_averages_its_members_and_round_trips(tmp_path):
+    rng = np.random.default_rng(8)
+    items = _items(rng, 4, rng.normal(scale=0.1, size=(N_PARTS, 3)))
+    a = train_joints(items, hidden=(8,), seed=0, max_iter=3)
+    b = train_joints(items, hidden=(6, 4), seed=1, max_iter=3, mirror=True)
+    a.training["motions"], b.training["motions"] = ["bvh:a.bvh"], ["bvh:b.bvh", "procedural"]
+    ens = JointEnsemble([a, JointEnsemble([b, a])])          # nested: flattened
+    assert len(ens.members) == 3
+    assert ens.training["motions"] == ["bvh:a.bvh", "bvh:b.bvh", "procedural"]
+    _, pose = items[0]
+    want = (2 * a.predict_world(pose.world, pose.conf) + b.predict_world(pose.world, pose.conf)) / 3
+    assert np.allclose(ens.predict_world(pose.world, pose.conf), want, rtol=0, atol=1e-12)
+    back = JointModel.load(ens.save(tmp_path / "e.npz"))
+    assert isinstance(back, JointEnsemble) and [m.mirror for m in back.members] == [
+        False, True, False]
+    assert back.training == ens.training
+    cam = pose.camera
+    assert (back.predict_camera(pose.world, pose.conf, cam)
+            == ens.predict_camera(pose.world, pose.conf, cam)).all()
+    with pytest.raises(ValueError, match="at least two"):
+        JointEnsemble([a])
+
+
+def test_bad_ensemble_files_are_refused_with_a_reason(tmp_path):
+    rng = np.random.default_rng(9)
+    items = _items(rng, 2, np.zeros((N_PARTS, 3)))
+    a = train_joints(items, hidden=(4,), seed=0, max_iter=2)
+    p = JointEnsemble([a, a]).save(tmp_path / "e.npz")
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(arrays["meta"]).decode())
+
+    def variant(name, meta=meta, drop=None):
+        out = {k: v for k, v in arrays.items() if k != drop}
+        out["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+        np.savez(tmp_path / name, **out)
+        return tmp_path / name
+    with pytest.raises(JointModelError, match="two or more members"):
+        JointModel.load(variant("one.npz", dict(meta, members=meta["members"][:1])))
+    with pytest.raises(JointModelError, match="another version"):
+        JointModel.load(variant("v.npz", dict(meta, version=2)))
+    with pytest.raises(JointModelError, match="not a pcnnpose-joint-mlp"):
+        JointModel.load(variant("f.npz", dict(meta, members=[meta["members"][0], {"x": 1}])))
+    with pytest.raises(JointModelError, match="missing"):
+        JointModel.load(variant("w.npz", drop="m1_w0"))
 
 
 def _corrupt(tmp_path, **change):
@@ -245,3 +295,42 @@ def test_the_motion_of_a_clip_is_its_bvh_file_whatever_the_cut():
     assert motion_of({"source": "synthetic bvh:002_03.bvh@4.100s"}) == "bvh:002_03.bvh"
     assert motion_of({"source": "synthetic procedural:walk"}) == "procedural"
     assert motion_of({"source": "png:/some/folder"}) == "other" == motion_of({})
+
+
+def test_mirror_training_judges_on_whole_held_out_clips_and_their_mirror_images():
+    from sklearn.metrics import r2_score
+
+    from sim.joints import training_rows
+    rng = np.random.default_rng(3)
+    items = _items(rng, 20, rng.normal(scale=0.15, size=(N_PARTS, 3)))
+    lines = []
+    jm = train_joints(items, hidden=(16,), seed=0, max_iter=8, mirror=True, log=lines.append)
+    t = jm.training
+    assert len(lines) == 8 and lines[-1].startswith("joint model epoch 8: held-out R^2")
+    assert t["held_out"] == "clips" and t["held_out_frames"] == 2 * 40     # two whole clips
+    assert len(t["held_out_r2"]) == t["iterations"] == 8
+    # the clips judged on are these two (seed 0's draw) with their mirror images: the kept
+    # perceptron scores the best epoch's R^2 on them
+    held = [items[i] for i in np.random.default_rng(0).permutation(20)[:2]]
+    x, y = training_rows(held)
+    xm, ym = mirror_rows(x, y)
+    x, y = np.concatenate([x, xm]), np.concatenate([y, ym])
+    assert r2_score(y, jm._forward(x)) == pytest.approx(max(t["held_out_r2"]), abs=2e-4)
+
+
+def test_held_out_early_stopping_keeps_the_best_epochs_weights():
+    from sklearn.neural_network import MLPRegressor
+
+    from sim.joints import _fit_held_out
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(300, 6))
+    y = x @ rng.normal(size=(6, 2)) + rng.normal(scale=0.5, size=(300, 2))
+    xv = rng.normal(size=(100, 6))
+    yv = xv @ rng.normal(size=(6, 2))          # another map: training soon stops helping
+    mlp = MLPRegressor(hidden_layer_sizes=(32,), learning_rate_init=0.05, random_state=0)
+    out = _fit_held_out(mlp, x, y, xv, yv, max_iter=200, patience=4)
+    scores = out["held_out_r2"]
+    assert out["epochs"] == len(scores) < 200 and out["best_epoch"] <= len(scores) - 5
+    assert scores[out["best_epoch"] - 1] == max(scores)
+    assert all(s < max(scores) + 1e-4 for s in scores[out["best_epoch"]:])   # why it stopped
+    assert mlp.score(xv, yv) == pytest.approx(max(scores), abs=1e-5)          # the best kept
