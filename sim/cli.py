@@ -532,12 +532,15 @@ def _train_joints(args):
         raise UsageError("--hidden widths must be >= 1 and --lag >= 0")
     if not args.alpha > 0:
         raise UsageError("--alpha must be > 0")
+    if args.epochs is not None and args.epochs < 1:
+        raise UsageError("--epochs must be >= 1")
     model = _parts_model(args.model)
     clips, held, motion = _unseen_motion_clips(args, "joints")
     t = time.time()
     items = clip_poses(clips, model, progress=True)
     jm = train_joints(items, hidden=hidden, lag=lag, seed=args.seed, alpha=args.alpha,
-                      mirror=args.mirror, log=lambda line: print(line, flush=True))
+                      mirror=args.mirror, epochs=args.epochs,
+                      log=lambda line: print(line, flush=True))
     jm.training.update({"data": [str(d) for d in args.data], "clips": len(clips),
                         "parts_model": str(args.model or "shipped"),
                         "held_out_motions": held,
@@ -997,6 +1000,10 @@ def build_parser():
                    help="joints: train on each frame and its left-right mirror image too, and "
                    "average each frame's joints with its mirror image's (default: "
                    f"{'on' if MIRROR else 'off'})")
+    p.add_argument("--epochs", type=int, default=None, metavar="N", help="joints: train "
+                   "exactly N epochs and keep the last (default: stop early once a held-out "
+                   "tenth stops improving); a tenth of the clips is still held out and scored "
+                   "each epoch")
     p.add_argument("--combine", nargs="+", default=None, metavar="M", help="joints: train "
                    "nothing; write one model that averages the joints of the joint models M "
                    "(two or more, e.g. two fits with and without --mirror)")

@@ -385,11 +385,12 @@ def _clip_holdout(rows, seed):
     return cat(order[n:], 0), cat(order[n:], 1), cat(order[:n], 0), cat(order[:n], 1)
 
 
-def _fit_held_out(mlp, x, y, xv, yv, max_iter, patience=10, tol=1e-4, log=None):
+def _fit_held_out(mlp, x, y, xv, yv, max_iter, patience=10, tol=1e-4, log=None, fixed=False):
     """Fit ``mlp`` one epoch at a time (``partial_fit``) and keep the weights of the epoch that
     scored best (R^2) on the held-out rows; stop once ``patience`` epochs in a row did not beat
-    the best by ``tol`` (scikit-learn's own early-stopping rule, on rows chosen here).
-    ``log``: called with a line per epoch."""
+    the best by ``tol`` (scikit-learn's own early-stopping rule, on rows chosen here). With
+    ``fixed`` all ``max_iter`` epochs run and the last one's weights are kept (the held-out
+    R^2 is still scored and recorded). ``log``: called with a line per epoch."""
     import time
     t0 = time.time()
     best, best_epoch, since, scores = -np.inf, 0, 0, []
@@ -406,15 +407,17 @@ def _fit_held_out(mlp, x, y, xv, yv, max_iter, patience=10, tol=1e-4, log=None):
         if log is not None:
             log(f"joint model epoch {epoch}: held-out R^2 {score:.5f} (best {best:.5f}, epoch "
                 f"{best_epoch}), {time.time() - t0:.0f} s")
-        if since > patience:
+        if since > patience and not fixed:
             break
-    mlp.coefs_, mlp.intercepts_ = coefs, intercepts
+    if not fixed:
+        mlp.coefs_, mlp.intercepts_ = coefs, intercepts
     return {"held_out": "clips", "epochs": len(scores), "best_epoch": best_epoch,
+            "kept": "last epoch" if fixed else "best epoch",
             "held_out_r2": [round(v, 5) for v in scores]}
 
 
 def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPHA,
-                 mirror=MIRROR, log=None):
+                 mirror=MIRROR, log=None, epochs=None):
     """Learn the joint model on the training frames of ``items`` [(ClipTruth, ClipPose)]; with
     ``mirror`` on each frame and its mirror image (:func:`mirror_rows`), the model then
     averaging over the two (:class:`JointModel`).
@@ -424,7 +427,12 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
     trained). With ``mirror`` the held-out tenth is whole clips, each with its mirror images
     (:func:`_clip_holdout`): a random tenth of the frames would hold the mirror twins and the
     neighbours of training frames and judge memory; ``log`` (e.g. ``print``) then gets a line
-    per epoch."""
+    per epoch.
+
+    ``epochs``: no early stopping; exactly that many epochs, the last one's weights kept. The
+    held-out tenth of the clips is still left out and scored every epoch (for the log and the
+    file's record), with or without ``mirror``: on the validation set the held-out R^2 peaked
+    long before the joints stopped improving (docs/keypoints.md 2b, session 26)."""
     import warnings
 
     from sklearn.exceptions import ConvergenceWarning
@@ -432,29 +440,35 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
     rows = [_clip_rows(clip, pose, lag) for clip, pose in items]
     x, y = _joined(rows)
     frames = len(x)
+    if epochs is not None and epochs < 1:
+        raise ValueError(f"joint training: epochs must be >= 1, not {epochs}")
     held = None
-    if mirror:
+    clips = mirror or epochs is not None          # hold out whole clips (below)
+    if clips:
         held = _clip_holdout(rows, seed) if frames >= EARLY_STOP_FRAMES else None
         if held is not None:
             x, y, xv, yv = held
+    if mirror:
         x, y = _with_mirror(x, y)
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
-    # scikit-learn's early stopping (no mirror) holds out a tenth of the frames: only where
-    # that is enough to judge by
-    mlp = MLPRegressor(hidden_layer_sizes=tuple(hidden), alpha=alpha, max_iter=max_iter,
-                       early_stopping=not mirror and len(x) >= EARLY_STOP_FRAMES,
-                       random_state=seed)
+    # scikit-learn's early stopping (neither mirror nor epochs) holds out a tenth of the
+    # frames: only where that is enough to judge by; a fixed epoch count runs them all
+    n = max_iter if epochs is None else epochs
+    mlp = MLPRegressor(hidden_layer_sizes=tuple(hidden), alpha=alpha, max_iter=n,
+                       early_stopping=not clips and len(x) >= EARLY_STOP_FRAMES,
+                       n_iter_no_change=10 if epochs is None else n, random_state=seed)
     extra = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         if held is None:
             mlp.fit((x - mean) / scale, y)
         else:
-            xv, yv = _with_mirror(xv, yv)
-            extra = _fit_held_out(mlp, (x - mean) / scale, y, (xv - mean) / scale, yv, max_iter,
-                                  log=log)
+            if mirror:
+                xv, yv = _with_mirror(xv, yv)
+            extra = _fit_held_out(mlp, (x - mean) / scale, y, (xv - mean) / scale, yv, n,
+                                  log=log, fixed=epochs is not None)
             extra["held_out_frames"] = int(len(held[2]))
 
     def f32(a):                                    # the precision the file keeps
@@ -464,5 +478,5 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
                       [f32(b) for b in mlp.intercepts_], int(lag),
                       {"frames": int(frames), "hidden": list(hidden), "seed": seed,
                        "iterations": int(extra.pop("epochs", mlp.n_iter_)), "alpha": alpha,
-                       "mirror": bool(mirror), **extra},
+                       "mirror": bool(mirror), "epochs_fixed": epochs is not None, **extra},
                       bool(mirror))

@@ -314,6 +314,8 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "--hidden"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--lag", "-1"],
      "--lag"),
+    (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--epochs", "0"],
+     "--epochs"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz"], "needs --data"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "a.npz"],
      "two or more"),

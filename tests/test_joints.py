@@ -334,3 +334,39 @@ def test_held_out_early_stopping_keeps_the_best_epochs_weights():
     assert scores[out["best_epoch"] - 1] == max(scores)
     assert all(s < max(scores) + 1e-4 for s in scores[out["best_epoch"]:])   # why it stopped
     assert mlp.score(xv, yv) == pytest.approx(max(scores), abs=1e-5)          # the best kept
+
+
+def test_a_fixed_epoch_count_runs_every_epoch_and_keeps_the_last():
+    from sklearn.neural_network import MLPRegressor
+
+    from sim.joints import _fit_held_out
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(300, 6))
+    y = x @ rng.normal(size=(6, 2)) + rng.normal(scale=0.5, size=(300, 2))
+    xv = rng.normal(size=(100, 6))
+    yv = xv @ rng.normal(size=(6, 2))          # another map: the held-out R^2 soon falls
+    mlp = MLPRegressor(hidden_layer_sizes=(32,), learning_rate_init=0.05, random_state=0)
+    out = _fit_held_out(mlp, x, y, xv, yv, max_iter=40, patience=4, fixed=True)
+    scores = out["held_out_r2"]
+    assert out["epochs"] == len(scores) == 40 and out["kept"] == "last epoch"
+    assert max(scores) > scores[-1] + 1e-3             # early stopping would have kept another
+    assert mlp.score(xv, yv) == pytest.approx(scores[-1], abs=1e-5)
+
+
+def test_training_for_fixed_epochs_holds_out_whole_clips_without_mirror_images():
+    from sklearn.metrics import r2_score
+
+    from sim.joints import training_rows
+    rng = np.random.default_rng(3)
+    items = _items(rng, 20, rng.normal(scale=0.15, size=(N_PARTS, 3)))
+    lines = []
+    jm = train_joints(items, hidden=(16,), seed=0, epochs=6, log=lines.append)
+    t = jm.training
+    assert not jm.mirror and t["epochs_fixed"] and t["kept"] == "last epoch"
+    assert len(lines) == t["iterations"] == len(t["held_out_r2"]) == 6
+    assert t["held_out"] == "clips" and t["held_out_frames"] == 2 * 40     # no mirror twins
+    held = [items[i] for i in np.random.default_rng(0).permutation(20)[:2]]
+    x, y = training_rows(held)
+    assert r2_score(y, jm._forward(x)) == pytest.approx(t["held_out_r2"][-1], abs=2e-4)
+    with pytest.raises(ValueError, match="epochs must be >= 1"):
+        train_joints(items, hidden=(4,), epochs=0)
