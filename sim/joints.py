@@ -5,8 +5,8 @@ The chip reports, per part, the weighted centroid of the pixels the tree gave th
 parts around it (a hand's toward the elbow and torso). The joint model learns how the fifteen
 centroids of one frame sit relative to the true joints, on the training splits' frames only,
 and predicts every joint from all of them: a multilayer perceptron (two ReLU layers),
-evaluated here in NumPy from the weights in ``golden/models/joints.npz``. Since session 25 that
-file holds two perceptrons whose joints are averaged (:class:`JointEnsemble`), one of them
+evaluated here in NumPy from the weights in ``golden/models/joints.npz``. Since session 26 that
+file holds three perceptrons whose joints are averaged (:class:`JointEnsemble`), two of them
 trained on mirror images too.
 
 * Input (:func:`features`), per frame, in world coordinates (Z up, floor at 0: the camera

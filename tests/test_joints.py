@@ -184,10 +184,13 @@ def test_a_saved_model_loads_to_the_same_predictions(tmp_path):
 
 
 def test_the_shipped_model_loads():
-    jm = JointModel.load()              # since session 25 the mean of two perceptrons
-    assert isinstance(jm, JointEnsemble) and [m.mirror for m in jm.members] == [False, True]
+    jm = JointModel.load()              # since session 26 the mean of three perceptrons
+    assert isinstance(jm, JointEnsemble)
+    assert [m.mirror for m in jm.members] == [False, True, True]
     assert all(m.training["frames"] > 10000 and len(m.weights) >= 2 for m in jm.members)
-    assert set(jm.training["motions"]) == set(jm.members[0].training["motions"])
+    assert jm.members[2].training["epochs_fixed"] and jm.members[2].training["iterations"] == 30
+    assert set(jm.training["motions"]) == set().union(*(m.training["motions"]
+                                                         for m in jm.members))
 
 
 def test_an_ensemble_averages_its_members_and_round_trips(tmp_path):
