@@ -50,8 +50,9 @@ HIDDEN = (1024, 512)
 LAG = 0
 ALPHA = 0.01                 # the MLP's L2 penalty
 #: Train on every frame and its mirror image, and predict the mean of a frame's joints and its
-#: mirror image's joints mirrored back (``train --task joints --mirror``; off for the shipped
-#: model, which was trained without: docs/keypoints.md 2b).
+#: mirror image's joints mirrored back (``train --task joints --mirror``; off by default, so
+#: that session 23's command still gives its model, the first of the shipped three; the other
+#: two were trained with it: docs/keypoints.md 2b).
 MIRROR = False
 #: Each part's (and joint's) mirror image: left and right swapped.
 SWAP = np.array([PART_NAMES.index(n.replace("l_", "#").replace("r_", "l_").replace("#", "r_"))
