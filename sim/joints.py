@@ -424,11 +424,11 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
     averaging over the two (:class:`JointModel`).
 
     Early stopping (training sets of :data:`EARLY_STOP_FRAMES` frames or more): without
-    ``mirror``, scikit-learn's own, on a random tenth of the frames (how the shipped model was
-    trained). With ``mirror`` the held-out tenth is whole clips, each with its mirror images
-    (:func:`_clip_holdout`): a random tenth of the frames would hold the mirror twins and the
-    neighbours of training frames and judge memory; ``log`` (e.g. ``print``) then gets a line
-    per epoch.
+    ``mirror``, scikit-learn's own, on a random tenth of the frames (how the first of the
+    shipped model's perceptrons was trained). With ``mirror`` the held-out tenth is whole
+    clips, each with its mirror images (:func:`_clip_holdout`): a random tenth of the frames
+    would hold the mirror twins and the neighbours of training frames and judge memory;
+    ``log`` (e.g. ``print``) then gets a line per epoch.
 
     ``epochs``: no early stopping; exactly that many epochs, the last one's weights kept. The
     held-out tenth of the clips is still left out and scored every epoch (for the log and the
@@ -438,11 +438,11 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
 
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPRegressor
+    if epochs is not None and epochs < 1:
+        raise ValueError(f"joint training: epochs must be >= 1, not {epochs}")
     rows = [_clip_rows(clip, pose, lag) for clip, pose in items]
     x, y = _joined(rows)
     frames = len(x)
-    if epochs is not None and epochs < 1:
-        raise ValueError(f"joint training: epochs must be >= 1, not {epochs}")
     held = None
     clips = mirror or epochs is not None          # hold out whole clips (below)
     if clips:
