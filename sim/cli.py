@@ -697,11 +697,13 @@ def _eval_pose(args, tasks):
     from .posture import PostureModel, PostureModelError
     model = _parts_model(args.model)
     pmodel = jmodel = None
+    motions_of = getattr(args, "motions_of", None)
     if "joints" in tasks:
         try:
             jmodel = JointModel.load(args.joint_model)
         except JointModelError as e:
             raise UsageError(str(e)) from None
+        trained = _trained_motions(motions_of) if motions_of else None
     if "posture" in tasks:
         try:
             pmodel = PostureModel.load(args.posture_model)
@@ -725,7 +727,9 @@ def _eval_pose(args, tasks):
                          "key_points": {f: k[f] for f in (
                              "map_10cm", "accuracy_10cm", "mean_error_m", "coverage",
                              "per_joint", "per_joint_map")},
-                         "by_motion": _joints_by_motion(items, jmodel)}
+                         "by_motion": _joints_by_motion(items, jmodel, trained),
+                         "by_motion_of": ([str(m) for m in motions_of] if motions_of
+                                          else str(args.joint_model or "shipped"))}
         for what, f in (("joints", r), ("key points", k)):
             print(f"{what}: mAP@10cm {f['map_10cm']} (fraction within 10 cm "
                   f"{f['accuracy_10cm']}), mean error {f['mean_error_m']} m over "
@@ -748,18 +752,43 @@ def _eval_pose(args, tasks):
               "fall alarm: "
               f"{f['detected']}/{f['fall_clips']} falls, {f['false_alarms']} false alarm(s) "
               f"in {f['non_fall_hours']} h of other clips ({f['false_alarms_per_hour']} per h)")
+        if f["starts_mid_fall"]:
+            print(f"  {len(f['starts_mid_fall'])} fall clip(s) start mid-fall (their first frame "
+                  f"is falling: {', '.join(f['starts_mid_fall'])}); recall over the others "
+                  f"{f['recall_onset_seen']}")
         for name, a in r["per_class"].items():
             print(f"  {name:>12}: {a}")
     return out
 
 
-def _joints_by_motion(items, jmodel):
+def _trained_motions(paths):
+    """Every motion the joint models in ``paths`` (``eval --motions-of``) trained on, so
+    that two models can be scored on the same groups of clips; a model file that does not
+    record its motions (before session 23) cannot say which clips it saw."""
+    from .joints import JointModel, JointModelError
+    out = set()
+    for path in paths:
+        try:
+            tr = JointModel.load(path).training
+        except JointModelError as e:
+            raise UsageError(f"--motions-of: {e}") from None
+        members = tr.get("members", [tr])
+        if any("motions" not in m for m in members):
+            raise UsageError(f"--motions-of: joint model {path} does not record the motions it "
+                             "trained on")
+        out |= {str(v) for m in members for v in m["motions"]}
+    return out
+
+
+def _joints_by_motion(items, jmodel, trained=None):
     """The joints figures by the motion the clips perform: ``procedural`` (the renderer's own,
     new parameters in every clip), ``mocap_unseen`` (a BVH motion the joint model was not
     trained on), ``unseen_motions`` (those two together), ``mocap_seen`` (one it was, by
-    another body in another scene: a pose prior may remember it), ``other``."""
+    another body in another scene: a pose prior may remember it), ``other``. ``trained``: the
+    motions counted as seen instead of the model's own (``eval --motions-of``)."""
     from .pose_eval import joints_eval
-    trained = set(jmodel.training.get("motions", ()))
+    if trained is None:
+        trained = set(jmodel.training.get("motions", ()))
     groups = {}
     for clip, pose in items:
         m = clip.motion
@@ -778,6 +807,11 @@ def _joints_by_motion(items, jmodel):
 
 
 def cmd_eval(args):
+    if args.motions_of:
+        if args.task not in ("joints", "all"):
+            raise UsageError("--motions-of groups the joints figures: it needs --task joints "
+                             "or all")
+        _trained_motions(args.motions_of)          # a bad file fails before the long work
     if args.task == "parts":
         res = _eval_parts(args)
         _write_json(args.json, res)
@@ -955,6 +989,10 @@ def build_parser():
                    "the key points into joints (pcnnpose train --task joints; default: the "
                    "shipped golden/models/joints.npz); the JSON's key_points field scores the "
                    "key points themselves")
+    p.add_argument("--motions-of", nargs="+", default=None, metavar="MODEL", help="joints: "
+                   "count a clip's motion as seen (by_motion's mocap_seen) when any of these "
+                   "joint models trained on it, instead of the scored model: scores two models "
+                   "on the same groups of clips (default: the scored model's own motions)")
     p.add_argument("--baseline", action="store_true", help="parts: also train and score the "
                    "Shotton-style forest (golden/forest.py) on the same pixels")
     p.add_argument("--plots", default=None, help="parts: write Fig. 7 and Fig. 8 (PNG) here "

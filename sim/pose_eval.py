@@ -293,7 +293,10 @@ def posture_data(items):
 
 def posture_eval(items, pmodel, alarm=None):
     """Posture accuracy and confusion on the scored frames of ``items``; the fall alarm over
-    whole clips: recall over the clips with a fall, false alarms per hour over the others."""
+    whole clips: recall over the clips with a fall, false alarms per hour over the others.
+    A clip whose first frame is already ``falling`` (the renderer can cut a fall's clip after
+    its onset, so no causal alarm sees the drop begin) counts in ``recall`` and is listed in
+    ``starts_mid_fall``; ``recall_onset_seen`` leaves those clips out."""
     from .posture import NO_PERSON, POSTURES, FallAlarm, cut_by_edge, fall_events, postures
     alarm = FallAlarm() if alarm is None else alarm
     y, pred, seen = [], [], []
@@ -313,7 +316,8 @@ def posture_eval(items, pmodel, alarm=None):
            for i, name in enumerate(POSTURES)}
     falls = hits = false = 0
     seconds = 0.0
-    missed, false_clips = [], []
+    missed, false_clips, mid_fall = [], [], []
+    mid_hits = 0
     for clip, pose in items:
         fired = alarm.run(pose.world, pose.conf, pose.fps,
                           cut_by_edge(pose.kp, pose.conf, clip.intrinsics), top=pose.top,
@@ -326,6 +330,9 @@ def posture_eval(items, pmodel, alarm=None):
             hits += ok
             if not ok:
                 missed.append(name)
+            if first == 0:                 # falling in its first frame: the onset is unseen
+                mid_fall.append(name)
+                mid_hits += ok
             false += sum(k < first for k in fired)
         else:
             seconds += clip.frames / pose.fps
@@ -344,7 +351,10 @@ def posture_eval(items, pmodel, alarm=None):
                      "false_alarms_per_hour": round(false / hours, 2) if hours else None,
                      "false_alarms": int(false), "fall_clips": falls, "detected": hits,
                      "non_fall_hours": round(hours, 4), "missed": missed,
-                     "false_alarm_clips": false_clips}}
+                     "false_alarm_clips": false_clips,
+                     "recall_onset_seen": (round((hits - mid_hits) / (falls - len(mid_fall)), 4)
+                                           if falls > len(mid_fall) else None),
+                     "starts_mid_fall": mid_fall}}
 
 
 def sums_of_summary(hw):

@@ -143,7 +143,24 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     assert not set(tr["motions"]) & set(tr["held_out_motions"])
     assert sum(g["clips"] for n, g in m["by_motion"].items() if n != "unseen_motions") == 1
     assert m["by_motion"]["unseen_motions"]["map_10cm"] == m["map_10cm"]
-    assert "mocap_seen" not in m["by_motion"]
+    assert "mocap_seen" not in m["by_motion"] and m["by_motion_of"] == str(jm)
+    # --motions-of: the groups follow the motions another model file records, not the scored
+    # model's (here a copy of jm that claims the test clip's motion)
+    other, bare = JointModel.load(jm), JointModel.load(jm)
+    other.training = {**other.training, "motions": sorted(tests)}
+    other.save(tmp_path / "o.npz")
+    assert main(["eval", "--task", "joints", "--data", str(data), "--joint-model", str(jm),
+                 "--motions-of", str(tmp_path / "o.npz"), "--json", str(tmp_path / "o.json")]) == 0
+    o = json.loads((tmp_path / "o.json").read_text())
+    assert o["by_motion_of"] == [str(tmp_path / "o.npz")] and o["map_10cm"] == m["map_10cm"]
+    assert o["by_motion"]["mocap_seen"] == m["by_motion"]["mocap_unseen"]
+    assert set(o["by_motion"]) == {"mocap_seen"}
+    bare.training = {k: v for k, v in bare.training.items() if k != "motions"}
+    bare.save(tmp_path / "b.npz")
+    capsys.readouterr()
+    assert main(["eval", "--task", "joints", "--data", str(data), "--motions-of",
+                 str(tmp_path / "o.npz"), str(tmp_path / "b.npz")]) == 2
+    assert "does not record the motions" in capsys.readouterr().err
     pm = tmp_path / "p.npz"
     assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pm),
                  "--trees", "5", "--min-leaf", "2"]) == 0
@@ -310,6 +327,9 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "no such model"),
     (["eval", "--task", "joints", "--data", ".", "--joint-model", "/nonexistent.npz"],
      "cannot read"),
+    (["eval", "--task", "parts", "--data", ".", "--motions-of", "a.npz"], "--task joints"),
+    (["eval", "--task", "joints", "--data", ".", "--motions-of", "/nonexistent.npz"],
+     "--motions-of: joint model /nonexistent.npz: cannot read"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--hidden", "a"],
      "--hidden"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--lag", "-1"],

@@ -552,3 +552,36 @@ def test_speeds_do_not_jump_when_the_person_appears():
     F = features(w, c, 30.0)
     assert np.abs(F[:, FEATURES.index("speed_z")]).max() < 1e-9
     assert np.abs(F[:, FEATURES.index("speed_xy")]).max() < 1e-9
+
+
+def test_fall_recall_lists_the_clips_that_start_mid_fall():
+    """``posture_eval``'s fall figures: a fall counts as detected when the alarm fires at or
+    after its first ``falling`` frame; a clip already falling in its first frame is listed in
+    ``starts_mid_fall`` and left out of ``recall_onset_seen`` (not out of ``recall``)."""
+    from sim.pose_eval import ClipPose, ClipTruth, posture_eval
+    T, fps = 12, 30.0
+    # clip name: (first falling frame or None, the frames the alarm fires at)
+    clips = {"late": (4, [6]), "later": (5, [9]), "early": (4, [2]), "mid_caught": (0, [5]),
+             "mid_missed": (0, []), "calm": (None, [3])}
+    items = []
+    for name, (first, _) in clips.items():
+        post = np.array(["standing"] * T, dtype="<U12")
+        if first is not None:
+            post[first:first + 3] = "falling"
+            post[first + 3:] = "lying"
+        truth = ClipTruth(np.zeros((T, N_PARTS, 3)), None, np.ones(T, bool), post, INTR, T)
+        pose = ClipPose(np.full((T, N_PARTS, 3), np.nan), np.zeros((T, N_PARTS)),
+                        np.full((T, N_PARTS, 3), np.nan), np.zeros(T), 0, fps, name=name)
+        items.append((truth, pose))
+    order = iter(clips.values())
+
+    class Alarm:                                  # fires where the table says, clip by clip
+        def run(self, *args, **kwargs):
+            return next(order)[1]
+
+    f = posture_eval(items, PostureModel.load(), alarm=Alarm())["fall"]
+    assert (f["fall_clips"], f["detected"]) == (5, 3)           # late, later, mid_caught
+    assert f["missed"] == ["early", "mid_missed"] and f["false_alarms"] == 2   # early, calm
+    assert f["false_alarm_clips"] == ["calm"] and f["recall"] == 0.6
+    assert f["starts_mid_fall"] == ["mid_caught", "mid_missed"]
+    assert f["recall_onset_seen"] == 0.6667                      # late, later; not early
