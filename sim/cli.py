@@ -214,7 +214,8 @@ def _sim_pose(rep, clip, params, frames):
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("joints (camera x, y, z in m: the joint model on the hardware's key-point sums), "
-          "posture (from the key points), key points present:")
+          f"posture (from the key points{' and the joints' if pm.reads_joints else ''}), "
+          "key points present:")
     print(f"{'frame':>5}  {'posture':<12} " + " ".join(f"{n:>17}" for n in show)
           + "  parts")
     frames_json = []
@@ -474,6 +475,25 @@ def _unseen_motion_clips(args, what):
     return clips, held, motion
 
 
+def _hidden(args):
+    """The joint perceptron's hidden layer widths, ``--hidden N,N`` (default ``HIDDEN``)."""
+    from .joints import HIDDEN
+    try:
+        return HIDDEN if args.hidden is None else tuple(int(v) for v in args.hidden.split(","))
+    except ValueError:
+        raise UsageError(f"--hidden {args.hidden!r}: give widths like 256,128") from None
+
+
+def _cross_fit_settings(args):
+    """``(hidden, epochs)`` of ``train --task posture --joints``'s two joint perceptrons."""
+    from .joints import CROSS_FIT_EPOCHS
+    hidden = _hidden(args)
+    epochs = CROSS_FIT_EPOCHS if args.epochs is None else args.epochs
+    if not hidden or min(hidden) < 1 or epochs < 1:
+        raise UsageError("--hidden widths and --epochs must be >= 1")
+    return hidden, epochs
+
+
 def _train_posture(args):
     from .pose_eval import clip_poses, posture_data
     from .posture import train_posture
@@ -481,15 +501,31 @@ def _train_posture(args):
         raise UsageError("--trees and --min-leaf must be >= 1, --max-depth >= 0 (0: no limit)")
     if Path(args.out).suffix.lower() != ".npz":
         raise UsageError(f"--out {args.out}: a posture model is an NPZ file (give P.npz)")
+    hidden, epochs = _cross_fit_settings(args) if args.joints else (None, None)
     model = _parts_model(args.model)
     clips, held, _ = _unseen_motion_clips(args, "posture")
-    X, y = posture_data(clip_poses(clips, model, progress=True))
+    items = clip_poses(clips, model, progress=True)
+    joints = record = None
+    if args.joints:
+        from .joints import cross_fit
+        if len(items) < 2:
+            raise UsageError("--joints cross-fits two joint models: it needs at least two "
+                             "training clips")
+        t = time.time()
+        joints, half = cross_fit(items, hidden=hidden, epochs=epochs, seed=args.seed,
+                                 log=lambda line: print(line, flush=True))
+        record = {"cross_fit": 2, "hidden": list(hidden), "epochs": epochs, "mirror": True,
+                  "seed": args.seed + 1, "first_half_clips": int(half.sum()),
+                  "seconds": round(time.time() - t, 1)}
+    X, y = posture_data(items, joints)
     t = time.time()
     pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth, min_leaf=args.min_leaf,
                        seed=args.seed)
     pm.training.update({"data": [str(d) for d in args.data], "held_out_motions": held,
                         "parts_model": str(args.model or "shipped"), "clips": len(clips),
                         "nodes": pm.nodes, "fit_seconds": round(time.time() - t, 1)})
+    if record:
+        pm.training["joints"] = record
     path = pm.save(args.out)
     kind = "one tree" if pm.trees == 1 else f"a forest of {pm.trees} trees"
     print(f"wrote {path}: posture model, {kind}, {pm.nodes} nodes ({pm.leaves} leaves), from "
@@ -521,12 +557,9 @@ def _combine_joints(args):
 
 
 def _train_joints(args):
-    from .joints import HIDDEN, LAG, train_joints
+    from .joints import LAG, train_joints
     from .pose_eval import clip_poses
-    try:
-        hidden = HIDDEN if args.hidden is None else tuple(int(v) for v in args.hidden.split(","))
-    except ValueError:
-        raise UsageError(f"--hidden {args.hidden!r}: give widths like 256,128") from None
+    hidden = _hidden(args)
     lag = LAG if args.lag is None else args.lag
     if not hidden or min(hidden) < 1 or lag < 0:
         raise UsageError("--hidden widths must be >= 1 and --lag >= 0")
@@ -571,6 +604,9 @@ def cmd_train(args):
     from .parts_eval import part_frames, train_model
     if args.combine is not None and args.task != "joints":
         raise UsageError("--combine combines joint models: give it with --task joints")
+    if args.joints and args.task != "posture":
+        raise UsageError("--joints gives the posture model the joints: give it with --task "
+                         "posture")
     if args.task == "joints" and args.combine is not None:
         return _combine_joints(args)
     if not args.data:
@@ -707,7 +743,9 @@ def _eval_pose(args, tasks):
     if "posture" in tasks:
         try:
             pmodel = PostureModel.load(args.posture_model)
-        except PostureModelError as e:
+            if pmodel.reads_joints and jmodel is None:
+                jmodel = JointModel.load(args.joint_model)
+        except (PostureModelError, JointModelError) as e:
             raise UsageError(str(e)) from None
     split = None if args.split == "all" else args.split
     clips = clip_paths(args.data, split)
@@ -743,9 +781,11 @@ def _eval_pose(args, tasks):
                   f"error {g['mean_error_m']} m (key points {g['key_points_map_10cm']}, "
                   f"{g['key_points_mean_error_m']} m)")
     if "posture" in tasks:
-        r = posture_eval(items, pmodel)
+        r = posture_eval(items, pmodel, jmodel=jmodel)
         out["posture"] = {"task": "posture", **r, **common,
-                          "posture_model": str(args.posture_model or "shipped")}
+                          "posture_model": str(args.posture_model or "shipped"),
+                          "joint_model": (str(args.joint_model or "shipped")
+                                          if pmodel.reads_joints else None)}
         f = r["fall"]
         print(f"posture: accuracy {r['accuracy']} over {r['frames']} frames "
               f"({r['accuracy_seen']} over the {r['frames_seen']} where the person is seen); "
@@ -985,7 +1025,8 @@ def build_parser():
                    "(pcnnpose train --task posture; default: the shipped "
                    "golden/models/posture.npz; the single tree's JSON files of before session "
                    "23 load too)")
-    p.add_argument("--joint-model", default=None, help="joints: the joint model that turns "
+    p.add_argument("--joint-model", default=None, help="joints (and posture, for a posture "
+                   "model that reads the joints): the joint model that turns "
                    "the key points into joints (pcnnpose train --task joints; default: the "
                    "shipped golden/models/joints.npz); the JSON's key_points field scores the "
                    "key points themselves")
@@ -1028,8 +1069,13 @@ def build_parser():
                    f"(default {POSTURE_DEPTH}; 0: no limit)")
     p.add_argument("--min-leaf", type=int, default=POSTURE_MIN_LEAF, help="posture: frames "
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
-    p.add_argument("--hidden", default=None, metavar="N,N", help="joints: hidden layer "
-                   f"widths (default {','.join(map(str, HIDDEN))})")
+    p.add_argument("--joints", action="store_true", help="posture: also learn from the "
+                   "joints of a joint model, cross-fitted: two perceptrons (--hidden, mirror "
+                   "images, --epochs, default 30), each trained on half of the training clips "
+                   "and giving the other half's joints; the model then reads the joint "
+                   "model's joints wherever it is used (how the shipped one is trained)")
+    p.add_argument("--hidden", default=None, metavar="N,N", help="joints (and posture with "
+                   f"--joints): hidden layer widths (default {','.join(map(str, HIDDEN))})")
     p.add_argument("--lag", type=int, default=None, help="joints: also feed the change "
                    "since this many frames back (default 0: none)")
     p.add_argument("--alpha", type=float, default=ALPHA, help="joints: the MLP's L2 penalty "
@@ -1041,7 +1087,7 @@ def build_parser():
     p.add_argument("--epochs", type=int, default=None, metavar="N", help="joints: train "
                    "exactly N epochs and keep the last (default: stop early once a held-out "
                    "tenth stops improving); a tenth of the clips is still held out and scored "
-                   "each epoch")
+                   "each epoch (posture with --joints: each perceptron's epochs, default 30)")
     p.add_argument("--combine", nargs="+", default=None, metavar="M", help="joints: train "
                    "nothing; write one model that averages the joints of the joint models M "
                    "(two or more, e.g. two fits with and without --mirror)")

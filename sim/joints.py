@@ -40,7 +40,7 @@ from golden.tree import N_PARTS, PART_NAMES
 
 __all__ = ["JointModel", "JointEnsemble", "JointModelError", "features", "train_joints",
            "default_joint_path", "training_rows", "mirror_rows", "motion_of", "test_motions",
-           "MIN_POINTS", "HIDDEN", "LAG", "ALPHA", "MIRROR"]
+           "MIN_POINTS", "HIDDEN", "LAG", "ALPHA", "MIRROR", "cross_fit", "CROSS_FIT_EPOCHS"]
 
 #: A frame needs this many key points for the joint model; fewer: no joints.
 MIN_POINTS = 3
@@ -481,3 +481,31 @@ def train_joints(items, hidden=HIDDEN, lag=LAG, seed=0, max_iter=200, alpha=ALPH
                        "iterations": int(extra.pop("epochs", mlp.n_iter_)), "alpha": alpha,
                        "mirror": bool(mirror), "epochs_fixed": epochs is not None, **extra},
                       bool(mirror))
+
+
+#: Epochs of each of :func:`cross_fit`'s two perceptrons (as the shipped model's third member).
+CROSS_FIT_EPOCHS = 30
+
+
+def cross_fit(items, hidden=HIDDEN, epochs=CROSS_FIT_EPOCHS, seed=0, log=None):
+    """``(joints, half)``: world joints (T, 15, 3) of every clip of ``items`` [(ClipTruth,
+    ClipPose)], each from a joint model that did not learn from that clip, for a model that
+    learns from joints (the posture forest, ``train --task posture --joints``): joints of the
+    clips a joint model fitted are better than any new clip's, and a model trained on them
+    would trust them too much. The clips are split at random (``seed``) into two halves
+    (``half``: True for the first); a perceptron (:func:`train_joints`, ``hidden``, mirror
+    images, exactly ``epochs`` epochs, seed ``seed + 1``) is trained on each half and gives
+    the other half's joints."""
+    if len(items) < 2:
+        raise ValueError("cross-fitted joints need at least two training clips")
+    half = np.random.default_rng(seed).permutation(len(items)) < len(items) // 2
+    models = []
+    for side in (True, False):
+        if log:
+            log(f"cross-fit: joint model on {int((half == side).sum())} of {len(items)} clips")
+        models.append(train_joints([it for it, h in zip(items, half) if h == side],
+                                   hidden=hidden, mirror=True, epochs=epochs, seed=seed + 1,
+                                   log=log))
+    joints = [models[1 if h else 0].predict_world(pose.world, pose.conf)
+              for (_, pose), h in zip(items, half)]
+    return joints, half

@@ -278,33 +278,42 @@ def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progre
     return out
 
 
-def posture_data(items):
+def posture_data(items, joints=None):
     """``(X, y)``: posture features and labels of every frame of ``items`` [(clip,
-    ClipPose)] (the training set of the posture model)."""
-    from .posture import features
+    ClipPose)] (the training set of the posture model); with ``joints`` (world joints of each
+    clip, ``sim.joints.cross_fit``) the joints' features too."""
+    from .posture import posture_inputs
     X, y = [], []
-    for clip, pose in items:
+    for k, (clip, pose) in enumerate(items):
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
-        X.append(features(pose.world, pose.conf, pose.fps))
+        X.append(posture_inputs(pose.world, pose.conf, pose.fps,
+                                None if joints is None else joints[k]))
         y.append(np.asarray(clip.posture))
     return np.concatenate(X), np.concatenate(y)
 
 
-def posture_eval(items, pmodel, alarm=None):
+def posture_eval(items, pmodel, alarm=None, jmodel=None):
     """Posture accuracy and confusion on the scored frames of ``items``; the fall alarm over
     whole clips: recall over the clips with a fall, false alarms per hour over the others.
     A clip whose first frame is already ``falling`` (the renderer can cut a fall's clip after
     its onset, so no causal alarm sees the drop begin) counts in ``recall`` and is listed in
-    ``starts_mid_fall``; ``recall_onset_seen`` leaves those clips out."""
+    ``starts_mid_fall``; ``recall_onset_seen`` leaves those clips out. A posture model that
+    reads the joints gets them from ``jmodel`` (default: the shipped joint model)."""
+    from .joints import JointModel
     from .posture import NO_PERSON, POSTURES, FallAlarm, cut_by_edge, fall_events, postures
     alarm = FallAlarm() if alarm is None else alarm
+    if pmodel.reads_joints and jmodel is None:
+        jmodel = JointModel.load()
     y, pred, seen = [], [], []
     for clip, pose in items:
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
+        joints = (jmodel.predict_world(pose.world, pose.conf) if pmodel.reads_joints
+                  else None)
         y.extend(np.asarray(clip.posture)[pose.lead_in:])
-        pred.extend(postures(pmodel, pose.world, pose.conf, pose.fps)[pose.lead_in:])
+        pred.extend(postures(pmodel, pose.world, pose.conf, pose.fps,
+                             joints)[pose.lead_in:])
         seen.extend(person_seen(clip, k) for k in range(pose.lead_in, clip.frames))
     y, pred, seen = np.asarray(y), np.asarray(pred), np.asarray(seen, dtype=bool)
     cols = POSTURES + (NO_PERSON,)
@@ -373,19 +382,21 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     person bits). Returns a dict of per-frame lists:
     ``kp`` (camera m), ``world``, ``present``, ``posture``, ``alarms``
     (frame positions where the fall alarm fired), and the joint model's (``jmodel``, default
-    the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels)."""
+    the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels); a posture
+    model that reads the joints (the shipped one since session 27) reads these."""
     from .joints import JointModel
     from .posture import FallAlarm, PostureModel, cut_by_edge, postures
     i = intrinsics
     kp = np.stack([key_points(s, i.fx, i.fy, i.cx, i.cy, params) for s in sums])
     conf = np.stack([s.w for s in sums]).astype(np.float64)
     world = camera.camera_to_world(kp)
+    jm = JointModel.load() if jmodel is None else jmodel
+    joints_world = jm.predict_world(world, conf)
     pm = PostureModel.load() if pmodel is None else pmodel
-    posture = postures(pm, world, conf, fps)
+    posture = postures(pm, world, conf, fps, joints_world)
     alarm = FallAlarm() if alarm is None else alarm
     fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top, top_edge=top_edge)
-    jm = JointModel.load() if jmodel is None else jmodel
-    joints = jm.predict_camera(world, conf, camera)
+    joints = camera.world_to_camera(joints_world.reshape(-1, 3)).reshape(joints_world.shape)
     return {"kp": kp, "world": world, "present": np.isfinite(kp[..., 0]),
             "posture": [str(p) for p in posture], "alarms": fired, "joints": joints,
             "joints_uv": i.project(joints)}

@@ -24,6 +24,7 @@ import numpy as np
 from .body import J
 
 __all__ = ["POSTURES", "FEATURES", "BASE_FEATURES", "CHANGE_FRAMES", "features",
+           "JOINT_FEATURES", "joint_features", "posture_inputs",
            "PostureModel", "PostureModelError",
            "train_posture", "default_posture_path", "POSTURE_TREES", "POSTURE_DEPTH",
            "POSTURE_MIN_LEAF", "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge",
@@ -39,6 +40,9 @@ BASE_FEATURES = ("head_z", "neck_z", "torso_z", "hip_z", "knee_z", "hand_z",
 #: Each of them also as its change since this many frames back (docs/keypoints.md 4).
 CHANGE_FRAMES = 5
 FEATURES = BASE_FEATURES + tuple(f"{name}_change" for name in BASE_FEATURES)
+#: The same features of the joint model's joints (``sim.joints``), which a posture model may
+#: read after :data:`FEATURES` (the shipped one since session 27, docs/keypoints.md 4).
+JOINT_FEATURES = tuple(f"joints_{name}" for name in FEATURES)
 
 #: A part has a key point when its weight sum reaches this (one full-weight pixel).
 MIN_CONF = 255
@@ -122,6 +126,21 @@ def features(world, conf, fps):
     return np.concatenate([base, base - base[back]], axis=1)
 
 
+def joint_features(joints, fps):
+    """(T, len(:data:`JOINT_FEATURES`)): :func:`features` of a clip's joints (T, 15, 3), world
+    coordinates, from the joint model (NaN: none, in the frames with too few key points)."""
+    j = np.asarray(joints, dtype=np.float64)
+    ok = np.isfinite(j).all(axis=2)
+    return features(np.where(ok[..., None], j, 0.0), np.where(ok, float(MIN_CONF), 0.0), fps)
+
+
+def posture_inputs(world, conf, fps, joints=None):
+    """A clip's posture features: :func:`features` of its key points, then, with ``joints``
+    (world coordinates), :func:`joint_features`."""
+    x = features(world, conf, fps)
+    return x if joints is None else np.concatenate([x, joint_features(joints, fps)], axis=1)
+
+
 class PostureModelError(ValueError):
     """A posture model file that cannot be used."""
 
@@ -170,6 +189,12 @@ class PostureModel:
     @property
     def trees(self):
         return len(self.roots)
+
+    @property
+    def reads_joints(self):
+        """Whether the model reads :data:`JOINT_FEATURES` (then :func:`postures` needs the
+        joint model's joints)."""
+        return len(self.inputs) > len(FEATURES)
 
     @property
     def nodes(self):
@@ -264,9 +289,10 @@ class PostureModel:
 
     @staticmethod
     def _inputs(p, meta):
-        """The features a model file says it reads: all of :data:`FEATURES`, or
+        """The features a model file says it reads: :data:`FEATURES` then
+        :data:`JOINT_FEATURES` (since session 27), :data:`FEATURES` alone (sessions 24-26), or
         :data:`BASE_FEATURES` (the models before session 24)."""
-        for names in (FEATURES, BASE_FEATURES):
+        for names in (FEATURES + JOINT_FEATURES, FEATURES, BASE_FEATURES):
             if meta.get("features") == list(names) and meta.get("classes") == list(POSTURES):
                 return names
         raise PostureModelError(f"posture model {p}: made for other features or classes")
@@ -323,9 +349,15 @@ class PostureModel:
 NO_PERSON = "none"
 
 
-def postures(pmodel, world, conf, fps):
-    """Posture names of a clip's frames (:data:`NO_PERSON` where no part has a key point)."""
-    out = pmodel.predict(features(world, conf, fps)).astype("<U12")
+def postures(pmodel, world, conf, fps, joints=None):
+    """Posture names of a clip's frames (:data:`NO_PERSON` where no part has a key point);
+    ``joints``: the joint model's world joints of the same frames, which a model that
+    :attr:`~PostureModel.reads_joints` needs (others ignore them)."""
+    if pmodel.reads_joints and joints is None:
+        raise ValueError("this posture model reads the joint model's joints: give joints")
+    out = pmodel.predict(posture_inputs(world, conf, fps,
+                                        joints if pmodel.reads_joints else None))
+    out = out.astype("<U12")
     out[~(np.asarray(conf) >= MIN_CONF).any(axis=1)] = NO_PERSON
     return out
 
@@ -342,17 +374,18 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
                   min_leaf=POSTURE_MIN_LEAF, seed=0):
     """Learn the model on training frames ``X`` (features) with labels ``y`` (names): a
     random forest of ``trees`` trees (each on a bootstrap draw of the frames, testing the
-    best of sqrt(len(FEATURES)) features at each node), or with ``trees=1`` a single decision
-    tree on all frames and features."""
+    best of sqrt(n) of a frame's n features at each node), or with ``trees=1`` a single
+    decision tree on all frames and features."""
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
     X = np.asarray(X, dtype=np.float64)
-    widths = {len(FEATURES): FEATURES, len(BASE_FEATURES): BASE_FEATURES}
+    widths = {len(FEATURES): FEATURES, len(BASE_FEATURES): BASE_FEATURES,
+              len(FEATURES) + len(JOINT_FEATURES): FEATURES + JOINT_FEATURES}
     if X.ndim != 2 or X.shape[1] not in widths or len(X) != len(y):
         raise ValueError(f"posture training: {X.shape} frames of features for {len(y)} "
                          f"labels; a frame has {len(FEATURES)} features (or the first "
-                         f"{len(BASE_FEATURES)})")
+                         f"{len(BASE_FEATURES)}, or {len(FEATURES)} more of the joints)")
     bad = set(np.unique(y)) - set(POSTURES)
     if bad:
         raise ValueError(f"posture labels not in {POSTURES}: {sorted(bad)}")

@@ -172,6 +172,18 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     assert {"accuracy", "confusion", "fall"} <= set(j) and 0 <= j["accuracy"] <= 1
     assert {"recall", "false_alarms_per_hour"} <= set(j["fall"])
     assert sum(map(sum, j["confusion"])) == j["frames"] == 3
+    # --joints: the posture model learns from cross-fitted joints too, and reads them
+    pj = tmp_path / "pj.npz"
+    assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pj),
+                 "--trees", "3", "--min-leaf", "2", "--joints", "--hidden", "8",
+                 "--epochs", "2"]) == 0
+    pjm = PostureModel.load(pj)
+    assert pjm.reads_joints and not PostureModel.load(pm).reads_joints
+    assert pjm.training["joints"]["cross_fit"] == 2 and pjm.training["joints"]["epochs"] == 2
+    assert main(["eval", "--task", "posture", "--data", str(data), "--posture-model", str(pj),
+                 "--joint-model", str(jm), "--json", str(tmp_path / "pj.json")]) == 0
+    q = json.loads((tmp_path / "pj.json").read_text())
+    assert q["joint_model"] == str(jm) and q["frames"] == 3
     assert main(["eval", "--task", "all", "--data", str(data), "--json", str(out)]) == 0
     j = json.loads(out.read_text())
     assert set(j) == {"detection", "parts", "joints", "posture"}
@@ -336,6 +348,10 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "--lag"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--epochs", "0"],
      "--epochs"),
+    (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--joints"],
+     "--task posture"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--joints",
+      "--epochs", "0"], "--epochs"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz"], "needs --data"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "a.npz"],
      "two or more"),

@@ -373,3 +373,35 @@ def test_training_for_fixed_epochs_holds_out_whole_clips_without_mirror_images()
     assert r2_score(y, jm._forward(x)) == pytest.approx(t["held_out_r2"][-1], abs=2e-4)
     with pytest.raises(ValueError, match="epochs must be >= 1"):
         train_joints(items, hidden=(4,), epochs=0)
+
+
+def test_cross_fitted_joints_come_from_the_model_that_did_not_see_the_clip(monkeypatch):
+    """``cross_fit``: two perceptrons, one per half of the clips (disjoint, covering them all),
+    each giving the other half's joints, with mirror images and a fixed epoch count."""
+    import sim.joints as sj
+    trained = []
+
+    class Fake:
+        def __init__(self, k):
+            self.k = k
+
+        def predict_world(self, world, conf):
+            return np.full(np.shape(world), float(self.k))
+
+    def fake_train(items, **kw):
+        trained.append(({pose.name for _, pose in items}, kw))
+        return Fake(len(trained) - 1)
+
+    monkeypatch.setattr(sj, "train_joints", fake_train)
+    items = [(None, ClipPose(np.zeros((2, N_PARTS, 3)), np.ones((2, N_PARTS)),
+                             np.zeros((2, N_PARTS, 3)), np.zeros(2), 0, 30.0, name=f"c{i}"))
+             for i in range(7)]
+    joints, half = sj.cross_fit(items, hidden=(8,), epochs=3, seed=5)
+    (a, kw), (b, _) = trained
+    assert a | b == {f"c{i}" for i in range(7)} and not a & b and len(a) == half.sum() == 3
+    assert kw["mirror"] and kw["epochs"] == 3 and kw["hidden"] == (8,) and kw["seed"] == 6
+    for (_, pose), j in zip(items, joints):
+        k = int(j[0, 0, 0])
+        assert pose.name not in trained[k][0]
+    with pytest.raises(ValueError, match="two"):
+        sj.cross_fit(items[:1])

@@ -444,6 +444,37 @@ def test_a_model_of_the_base_features_reads_the_first_columns(tmp_path):
         train_posture(X[:, :5], y)
 
 
+def test_a_posture_model_on_the_joints_reads_them(tmp_path):
+    """A model trained on the key points' and the joints' features (``train --task posture
+    --joints``) says so in its file, needs the joints, and follows them: here a stump on the
+    joints' upper-body height, which the key points put elsewhere."""
+    from sim.posture import JOINT_FEATURES, features, joint_features, posture_inputs
+    col = len(FEATURES) + JOINT_FEATURES.index("joints_upper_z")
+    m = _stump(col, 0.7, "lying", "standing")
+    m.inputs = FEATURES + JOINT_FEATURES
+    back = PostureModel.load(m.save(tmp_path / "j.npz"))
+    assert back.reads_joints and back.inputs == FEATURES + JOINT_FEATURES
+    assert not _stump(0, 0.5, "lying", "standing").reads_joints
+    w, c = _track(np.full(6, 1.3))                 # the key points: standing tall
+    low, _ = _track(np.full(6, 0.3))               # the joints: lying low
+    with pytest.raises(ValueError, match="joints"):
+        postures(back, w, c, 30.0)
+    assert list(postures(back, w, c, 30.0, low)) == ["lying"] * 6
+    assert list(postures(back, w, c, 30.0, w)) == ["standing"] * 6
+    # the joints' features are the key points' features of joints seen in full; a frame
+    # without joints (NaN: too few key points) keeps the previous frame's
+    assert np.allclose(joint_features(low, 30.0), features(low, np.full((6, N_PARTS), 255.0),
+                                                           30.0))
+    gap = low.copy()
+    gap[3] = np.nan
+    assert np.allclose(joint_features(gap, 30.0), joint_features(low, 30.0))
+    assert posture_inputs(w, c, 30.0, low).shape == (6, len(FEATURES) + len(JOINT_FEATURES))
+    X = np.random.default_rng(3).uniform(0, 2, (200, len(FEATURES) + len(JOINT_FEATURES)))
+    y = np.where(X[:, col] < 0.6, "lying", "standing")
+    t = train_posture(X, y, trees=3, min_leaf=5)
+    assert t.reads_joints and (t.predict(X) == y).mean() > 0.97
+
+
 def test_no_key_points_means_no_posture():
     m = _stump(0, 0.5, "lying", "standing")
     w, c = _track(np.full(5, 1.3))
