@@ -553,9 +553,16 @@ def test_bad_posture_npz_files(tmp_path, case, message):
 
 
 def test_shipped_posture_model_loads():
+    """The shipped forest (session 27) reads the key points' features, their changes and the
+    same of the joints, learned from cross-fitted joints."""
+    from sim.posture import JOINT_FEATURES
     m = PostureModel.load()
-    assert len(m.feature) > 3 and m.training["frames"] > 1000
-    assert m.inputs == FEATURES and (m.feature >= len(BASE_FEATURES)).any()   # the changes too
+    assert len(m.feature) > 3 and m.training["frames"] > 1000 and m.trees == 50
+    assert m.inputs == FEATURES + JOINT_FEATURES and m.reads_joints
+    used = m.feature[m.feature >= 0]
+    assert ((used >= len(BASE_FEATURES)) & (used < len(FEATURES))).any()   # the changes
+    assert (used >= len(FEATURES)).any() and (used < len(FEATURES)).any()  # joints, key points
+    assert m.training["joints"]["cross_fit"] == 2 and m.training["joints"]["epochs"] == 30
 
 
 def test_key_points_of_true_parts_land_near_the_joints():
