@@ -607,6 +607,9 @@ def cmd_train(args):
     if args.joints and args.task != "posture":
         raise UsageError("--joints gives the posture model the joints: give it with --task "
                          "posture")
+    if args.task == "posture" and not args.joints and (args.hidden or args.epochs is not None):
+        raise UsageError("--hidden and --epochs shape the joint perceptrons of a posture "
+                         "model: give them with --joints")
     if args.task == "joints" and args.combine is not None:
         return _combine_joints(args)
     if not args.data:

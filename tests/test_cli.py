@@ -352,6 +352,8 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "--task posture"),
     (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--joints",
       "--epochs", "0"], "--epochs"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--epochs", "5"],
+     "give them with --joints"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz"], "needs --data"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "a.npz"],
      "two or more"),
