@@ -43,6 +43,9 @@ FEATURES = BASE_FEATURES + tuple(f"{name}_change" for name in BASE_FEATURES)
 #: The same features of the joint model's joints (``sim.joints``), which a posture model may
 #: read after :data:`FEATURES` (the shipped one since session 27, docs/keypoints.md 4).
 JOINT_FEATURES = tuple(f"joints_{name}" for name in FEATURES)
+#: The feature sets a posture model can read: the key points' and the joints' (since session
+#: 27), the key points' (sessions 24-26), the 14 base features (before session 24).
+INPUT_SETS = (FEATURES + JOINT_FEATURES, FEATURES, BASE_FEATURES)
 
 #: A part has a key point when its weight sum reaches this (one full-weight pixel).
 MIN_CONF = 255
@@ -292,7 +295,7 @@ class PostureModel:
         """The features a model file says it reads: :data:`FEATURES` then
         :data:`JOINT_FEATURES` (since session 27), :data:`FEATURES` alone (sessions 24-26), or
         :data:`BASE_FEATURES` (the models before session 24)."""
-        for names in (FEATURES + JOINT_FEATURES, FEATURES, BASE_FEATURES):
+        for names in INPUT_SETS:
             if meta.get("features") == list(names) and meta.get("classes") == list(POSTURES):
                 return names
         raise PostureModelError(f"posture model {p}: made for other features or classes")
@@ -380,8 +383,7 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
     X = np.asarray(X, dtype=np.float64)
-    widths = {len(FEATURES): FEATURES, len(BASE_FEATURES): BASE_FEATURES,
-              len(FEATURES) + len(JOINT_FEATURES): FEATURES + JOINT_FEATURES}
+    widths = {len(names): names for names in INPUT_SETS}
     if X.ndim != 2 or X.shape[1] not in widths or len(X) != len(y):
         raise ValueError(f"posture training: {X.shape} frames of features for {len(y)} "
                          f"labels; a frame has {len(FEATURES)} features (or the first "
