@@ -596,20 +596,60 @@ def _parts_model(path):
         raise UsageError(str(e)) from None
 
 
+#: ``train``'s options that only some of its kinds of training read: option -> (its flag,
+#: the kinds that read it). A kind is the task, ``posture --joints`` or ``joints --combine``.
+_TRAIN_OPTIONS = {
+    "layers": ("--layers", ("parts",)),
+    "per_frame": ("--per-frame", ("parts",)),
+    "model": ("--model", ("posture", "posture --joints", "joints")),
+    "trees": ("--trees", ("posture", "posture --joints")),
+    "max_depth": ("--max-depth", ("posture", "posture --joints")),
+    "min_leaf": ("--min-leaf", ("posture", "posture --joints")),
+    "hidden": ("--hidden", ("joints", "posture --joints")),
+    "epochs": ("--epochs", ("joints", "posture --joints")),
+    "lag": ("--lag", ("joints",)),
+    "alpha": ("--alpha", ("joints",)),
+    "mirror": ("--mirror/--no-mirror", ("joints",)),
+}
+
+
+def _train_options(args):
+    """Refuse an option the chosen training would ignore (bad usage, not silently dropped),
+    then fill in the defaults of the options left out."""
+    from .joints import ALPHA, MIRROR
+    from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF, POSTURE_TREES
+    if args.combine is not None and args.task != "joints":
+        raise UsageError("--combine combines joint models: give it with --task joints")
+    if args.joints and args.task != "posture":
+        raise UsageError("--joints gives the posture model the joints: give it with --task "
+                         "posture")
+    if args.task == "posture" and not args.joints and (args.hidden is not None
+                                                        or args.epochs is not None):
+        raise UsageError("--hidden and --epochs shape the joint perceptrons of a posture "
+                         "model: give them with --joints")
+    kind = {("posture", True): "posture --joints"}.get((args.task, args.joints), args.task)
+    if args.task == "joints" and args.combine is not None:
+        kind = "joints --combine"
+    for name, (flag, kinds) in _TRAIN_OPTIONS.items():
+        if getattr(args, name) is not None and kind not in kinds:
+            readers = [k for k in kinds if k.split()[0] == k or k.split()[0] not in kinds]
+            raise UsageError(f"{flag} is for train --task {' or --task '.join(readers)}; "
+                             f"--task {kind} would ignore it: leave it out")
+    defaults = {"layers": 6, "per_frame": 300, "trees": POSTURE_TREES,
+                "max_depth": POSTURE_DEPTH, "min_leaf": POSTURE_MIN_LEAF, "alpha": ALPHA,
+                "mirror": MIRROR}
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+
 def cmd_train(args):
     from tqdm import tqdm
 
     from golden.tree import MAX_LAYERS
 
     from .parts_eval import part_frames, train_model
-    if args.combine is not None and args.task != "joints":
-        raise UsageError("--combine combines joint models: give it with --task joints")
-    if args.joints and args.task != "posture":
-        raise UsageError("--joints gives the posture model the joints: give it with --task "
-                         "posture")
-    if args.task == "posture" and not args.joints and (args.hidden or args.epochs is not None):
-        raise UsageError("--hidden and --epochs shape the joint perceptrons of a posture "
-                         "model: give them with --joints")
+    _train_options(args)
     if args.task == "joints" and args.combine is not None:
         return _combine_joints(args)
     if not args.data:
@@ -1058,19 +1098,20 @@ def build_parser():
                    help="parts: the body-part tree (default); posture: the posture forest on the "
                    "key points of the body-part model --model; joints: the joint model "
                    "(sim/joints.py) on the same key points")
-    p.add_argument("--model", default=None, help="posture: the body-part model whose key "
-                   "points it learns from (default: the shipped one)")
-    p.add_argument("--layers", type=int, default=6, help="tree layers, 1..6 (default 6)")
+    p.add_argument("--model", default=None, help="posture and joints: the body-part model "
+                   "whose key points they learn from (default: the shipped one)")
+    p.add_argument("--layers", type=int, default=None, help="parts: tree layers, 1..6 "
+                   "(default 6)")
     p.add_argument("--seed", type=int, default=0, help="the seed of the pixel draw, the "
                    "forest or the MLP (default 0)")
-    p.add_argument("--per-frame", type=int, default=300, help="training pixels drawn per "
-                   "frame (default 300)")
-    p.add_argument("--trees", type=int, default=POSTURE_TREES, help="posture: trees of the "
+    p.add_argument("--per-frame", type=int, default=None, help="parts: training pixels drawn "
+                   "per frame (default 300)")
+    p.add_argument("--trees", type=int, default=None, help="posture: trees of the "
                    f"random forest (default {POSTURE_TREES}; 1: one decision tree on every "
                    "frame, the model shipped until session 23)")
-    p.add_argument("--max-depth", type=int, default=POSTURE_DEPTH, help="posture: tree depth "
+    p.add_argument("--max-depth", type=int, default=None, help="posture: tree depth "
                    f"(default {POSTURE_DEPTH}; 0: no limit)")
-    p.add_argument("--min-leaf", type=int, default=POSTURE_MIN_LEAF, help="posture: frames "
+    p.add_argument("--min-leaf", type=int, default=None, help="posture: frames "
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
     p.add_argument("--joints", action="store_true", help="posture: also learn from the "
                    "joints of a joint model, cross-fitted: two perceptrons (--hidden, mirror "
@@ -1081,9 +1122,9 @@ def build_parser():
                    f"--joints): hidden layer widths (default {','.join(map(str, HIDDEN))})")
     p.add_argument("--lag", type=int, default=None, help="joints: also feed the change "
                    "since this many frames back (default 0: none)")
-    p.add_argument("--alpha", type=float, default=ALPHA, help="joints: the MLP's L2 penalty "
+    p.add_argument("--alpha", type=float, default=None, help="joints: the MLP's L2 penalty "
                    f"(default {ALPHA})")
-    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=MIRROR,
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
                    help="joints: train on each frame and its left-right mirror image too, and "
                    "average each frame's joints with its mirror image's (default: "
                    f"{'on' if MIRROR else 'off'})")
