@@ -499,6 +499,8 @@ def _train_posture(args):
     from .posture import train_posture
     if args.trees < 1 or args.max_depth < 0 or args.min_leaf < 1:
         raise UsageError("--trees and --min-leaf must be >= 1, --max-depth >= 0 (0: no limit)")
+    if args.iterations < 1 or not args.rate > 0 or args.max_leaves < 2:
+        raise UsageError("--iterations must be >= 1, --rate > 0, --max-leaves >= 2")
     if Path(args.out).suffix.lower() != ".npz":
         raise UsageError(f"--out {args.out}: a posture model is an NPZ file (give P.npz)")
     hidden, epochs = _cross_fit_settings(args) if args.joints else (None, None)
@@ -519,15 +521,21 @@ def _train_posture(args):
                   "seconds": round(time.time() - t, 1)}
     X, y = posture_data(items, joints)
     t = time.time()
-    pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth, min_leaf=args.min_leaf,
-                       seed=args.seed)
+    try:
+        pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth,
+                           min_leaf=args.min_leaf, seed=args.seed,
+                           kind="boosting" if args.boosting else "forest",
+                           iterations=args.iterations, rate=args.rate, leaves=args.max_leaves)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     pm.training.update({"data": [str(d) for d in args.data], "held_out_motions": held,
                         "parts_model": str(args.model or "shipped"), "clips": len(clips),
                         "nodes": pm.nodes, "fit_seconds": round(time.time() - t, 1)})
     if record:
         pm.training["joints"] = record
     path = pm.save(args.out)
-    kind = "one tree" if pm.trees == 1 else f"a forest of {pm.trees} trees"
+    kind = ("one tree" if pm.trees == 1 else f"a forest of {pm.trees} trees"
+            if pm.kind == "forest" else f"{pm.trees} boosted trees ({args.iterations} rounds)")
     print(f"wrote {path}: posture model, {kind}, {pm.nodes} nodes ({pm.leaves} leaves), from "
           f"{len(X)} frames of {len(clips)} training clip(s), fitted in "
           f"{pm.training['fit_seconds']} s")
@@ -607,6 +615,9 @@ _TRAIN_OPTIONS = {
     "min_leaf": ("--min-leaf", ("posture", "posture --joints")),
     "hidden": ("--hidden", ("joints", "posture --joints")),
     "epochs": ("--epochs", ("joints", "posture --joints")),
+    "iterations": ("--iterations", ("posture", "posture --joints")),
+    "rate": ("--rate", ("posture", "posture --joints")),
+    "max_leaves": ("--max-leaves", ("posture", "posture --joints")),
     "lag": ("--lag", ("joints",)),
     "alpha": ("--alpha", ("joints",)),
     "mirror": ("--mirror/--no-mirror", ("joints",)),
@@ -617,7 +628,14 @@ def _train_options(args):
     """Refuse an option the chosen training would ignore (bad usage, not silently dropped),
     then fill in the defaults of the options left out."""
     from .joints import ALPHA, MIRROR
-    from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF, POSTURE_TREES
+    from .posture import (
+        BOOST_ITERATIONS,
+        BOOST_LEAVES,
+        BOOST_RATE,
+        POSTURE_DEPTH,
+        POSTURE_MIN_LEAF,
+        POSTURE_TREES,
+    )
     if args.combine is not None and args.task != "joints":
         raise UsageError("--combine combines joint models: give it with --task joints")
     if args.joints and args.task != "posture":
@@ -627,6 +645,15 @@ def _train_options(args):
                                                         or args.epochs is not None):
         raise UsageError("--hidden and --epochs shape the joint perceptrons of a posture "
                          "model: give them with --joints")
+    if args.boosting and args.task != "posture":
+        raise UsageError("--boosting trains boosted posture trees: give it with --task posture")
+    if args.boosting and args.trees is not None:
+        raise UsageError("--trees is the forest's: boosted trees grow --iterations rounds")
+    given = [f for f, name in (("--iterations", "iterations"), ("--rate", "rate"),
+                               ("--max-leaves", "max_leaves")) if getattr(args, name) is not None]
+    if given and args.task == "posture" and not args.boosting:
+        raise UsageError(f"{', '.join(given)} shape boosted posture trees: give them with "
+                         "--boosting")
     kind = {("posture", True): "posture --joints"}.get((args.task, args.joints), args.task)
     if args.task == "joints" and args.combine is not None:
         kind = "joints --combine"
@@ -637,7 +664,8 @@ def _train_options(args):
                              f"--task {kind} would ignore it: leave it out")
     defaults = {"layers": 6, "per_frame": 300, "trees": POSTURE_TREES,
                 "max_depth": POSTURE_DEPTH, "min_leaf": POSTURE_MIN_LEAF, "alpha": ALPHA,
-                "mirror": MIRROR}
+                "mirror": MIRROR, "iterations": BOOST_ITERATIONS, "rate": BOOST_RATE,
+                "max_leaves": BOOST_LEAVES}
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -939,7 +967,14 @@ def _geometry(p):
 
 def build_parser():
     from .joints import ALPHA, HIDDEN, MIRROR
-    from .posture import POSTURE_DEPTH, POSTURE_MIN_LEAF, POSTURE_TREES
+    from .posture import (
+        BOOST_ITERATIONS,
+        BOOST_LEAVES,
+        BOOST_RATE,
+        POSTURE_DEPTH,
+        POSTURE_MIN_LEAF,
+        POSTURE_TREES,
+    )
     ap = argparse.ArgumentParser(
         prog="pcnnpose",
         description="PCNN depth-camera posture accelerator: simulate, build, render, bench.")
@@ -1113,6 +1148,15 @@ def build_parser():
                    f"(default {POSTURE_DEPTH}; 0: no limit)")
     p.add_argument("--min-leaf", type=int, default=None, help="posture: frames "
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
+    p.add_argument("--boosting", action="store_true", help="posture: gradient-boosted trees "
+                   "(scikit-learn's histogram boosting, exported) instead of the random "
+                   "forest (how the shipped model is trained since session 28)")
+    p.add_argument("--iterations", type=int, default=None, help="posture with --boosting: "
+                   f"rounds, one tree per class each (default {BOOST_ITERATIONS})")
+    p.add_argument("--rate", type=float, default=None, help="posture with --boosting: the "
+                   f"learning rate (default {BOOST_RATE})")
+    p.add_argument("--max-leaves", type=int, default=None, help="posture with --boosting: "
+                   f"leaves of a tree at most (default {BOOST_LEAVES})")
     p.add_argument("--joints", action="store_true", help="posture: also learn from the "
                    "joints of a joint model, cross-fitted: two perceptrons (--hidden, mirror "
                    "images, --epochs, default 30), each trained on half of the training clips "

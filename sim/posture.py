@@ -154,15 +154,24 @@ def default_posture_path():
 
 @dataclass
 class PostureModel:
-    """A forest of binary decision trees over :data:`FEATURES` (``inputs``: the models before
-    session 24 read :data:`BASE_FEATURES` alone, the first columns), all trees' nodes in one set of
-    arrays. Node ``i`` tests ``float32(x[feature[i]]) <= threshold[i]`` (then ``left[i]``, else
-    ``right[i]``: indices into the same arrays); a leaf (``feature == -1``) holds how many
-    training frames of each class reached it, ``counts[i]`` (its tree's bootstrap draw). Tree
-    ``t`` starts at node ``roots[t]``. A frame's class has the largest sum of its leaves'
-    fractions over the trees (the earlier class on a tie), as scikit-learn's random forest
-    votes. One tree whose leaves hold a single class each is the decision tree shipped until
-    session 23, which :meth:`load` still reads from its JSON file."""
+    """Binary decision trees over :data:`FEATURES` (``inputs``: the models before session 24
+    read :data:`BASE_FEATURES` alone, the first columns), all trees' nodes in one set of
+    arrays. Node ``i`` tests ``x[feature[i]] <= threshold[i]`` (then ``left[i]``, else
+    ``right[i]``: indices into the same arrays; ``x`` rounded to float32 first when
+    ``float32_inputs``; a NaN feature goes left where ``nan_left[i]``, else right). Tree ``t``
+    starts at node ``roots[t]``; a leaf has ``feature == -1``. Two kinds:
+
+    * ``"forest"``: a leaf holds how many training frames of each class reached it,
+      ``counts[i]`` (its tree's bootstrap draw). A frame's class has the largest sum of its
+      leaves' fractions over the trees (the earlier class on a tie), as scikit-learn's random
+      forest votes. One tree whose leaves hold a single class each is the decision tree
+      shipped until session 23, which :meth:`load` still reads from its JSON file.
+    * ``"boosting"``: gradient-boosted trees (scikit-learn's
+      ``HistGradientBoostingClassifier``): tree ``t`` adds its leaf's ``leaf_value`` to the
+      score of class ``tree_class[t]``; the scores start at ``bias`` (``-inf`` for a class
+      the training frames do not hold), and the class with the largest score wins (the
+      earlier on a tie). The trees are summed in order, as scikit-learn does, so the scores
+      are its raw predictions bit for bit."""
 
     feature: np.ndarray
     threshold: np.ndarray
@@ -171,23 +180,52 @@ class PostureModel:
     counts: np.ndarray
     roots: np.ndarray
     training: dict
-    #: scikit-learn's trees compare the features rounded to float32 (the old JSON tree: not)
+    #: scikit-learn's forests compare the features rounded to float32 (the old JSON tree and
+    #: the boosted trees: not)
     float32_inputs: bool = True
     #: the features the model reads: the first ``len(inputs)`` columns of :func:`features`
     inputs: tuple = FEATURES
+    kind: str = "forest"
+    #: boosting: each node's value (a leaf's), each tree's class, the classes' start scores
+    leaf_value: np.ndarray = None
+    tree_class: np.ndarray = None
+    bias: np.ndarray = None
+    #: where a NaN feature goes (None: right everywhere)
+    nan_left: np.ndarray = None
 
     FORMAT = "pcnnpose-posture-forest"
     TREE_FORMAT = "pcnnpose-posture-tree"          # the single tree's JSON (read only)
 
+    KINDS = ("forest", "boosting")
+
     def __post_init__(self):
+        if self.kind not in self.KINDS:
+            raise ValueError(f"posture model kind {self.kind!r}: one of {self.KINDS}")
         self.feature = np.asarray(self.feature, dtype=np.int64)
         self.threshold = np.asarray(self.threshold, dtype=np.float64)
         self.left = np.asarray(self.left, dtype=np.int64)
         self.right = np.asarray(self.right, dtype=np.int64)
-        self.counts = np.asarray(self.counts, dtype=np.int64)
         self.roots = np.asarray(self.roots, dtype=np.int64)
-        tot = self.counts.sum(axis=1, keepdims=True) if self.counts.ndim == 2 else 1
-        self.value = self.counts / np.maximum(tot, 1)       # each leaf's class fractions
+        n = len(self.feature)
+        self.nan_left = (np.zeros(n, dtype=bool) if self.nan_left is None
+                         else np.asarray(self.nan_left, dtype=bool))
+        if self.kind == "forest":
+            self.counts = np.asarray(self.counts, dtype=np.int64)
+            tot = self.counts.sum(axis=1, keepdims=True) if self.counts.ndim == 2 else 1
+            self.value = self.counts / np.maximum(tot, 1)       # each leaf's class fractions
+            self.start = np.zeros(len(POSTURES))
+        else:
+            self.leaf_value = np.asarray(self.leaf_value, dtype=np.float64)
+            self.tree_class = np.asarray(self.tree_class, dtype=np.int64)
+            self.bias = np.asarray(self.bias, dtype=np.float64)
+            self.start = self.bias
+            self.value = None
+            if (self.leaf_value.shape == (n,) and self.tree_class.shape == self.roots.shape
+                    and ((self.tree_class >= 0) & (self.tree_class < len(POSTURES))).all()):
+                # each node's contribution: its value in its tree's class column
+                tree = np.searchsorted(self.roots, np.arange(n), side="right") - 1
+                self.value = np.zeros((n, len(POSTURES)))
+                self.value[np.arange(n), self.tree_class[np.maximum(tree, 0)]] = self.leaf_value
 
     @property
     def trees(self):
@@ -208,7 +246,8 @@ class PostureModel:
         return int((self.feature < 0).sum())
 
     def votes(self, X):
-        """(len(X), len(POSTURES)) sums of the leaves' class fractions."""
+        """(len(X), len(POSTURES)) the classes' scores: a forest's sums of the leaves' class
+        fractions, boosted trees' start scores plus their leaves' values."""
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] < len(self.inputs):
             raise ValueError(f"posture model: frames of {X.shape[1:]} features, it reads "
@@ -217,7 +256,7 @@ class PostureModel:
         if self.float32_inputs:
             X = X.astype(np.float32).astype(np.float64)
         rows = np.arange(len(X))
-        out = np.zeros((len(X), len(POSTURES)))
+        out = np.tile(self.start, (len(X), 1))
         for root in self.roots:
             node = np.full(len(X), root, dtype=np.int64)
             while True:
@@ -225,7 +264,8 @@ class PostureModel:
                 inner = f >= 0
                 if not inner.any():
                     break
-                go_left = X[rows, np.maximum(f, 0)] <= self.threshold[node]
+                x = X[rows, np.maximum(f, 0)]
+                go_left = (x <= self.threshold[node]) | (np.isnan(x) & self.nan_left[node])
                 node = np.where(inner, np.where(go_left, self.left[node], self.right[node]),
                                 node)
             out += self.value[node]
@@ -238,16 +278,20 @@ class PostureModel:
         """Write the model as an NPZ file (``path`` as given, no suffix added)."""
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"format": self.FORMAT, "version": 1, "features": list(self.inputs),
-                "classes": list(POSTURES), "float32_inputs": bool(self.float32_inputs),
-                "training": self.training}
+        meta = {"format": self.FORMAT, "version": 1 if self.kind == "forest" else 2,
+                "kind": self.kind, "features": list(self.inputs), "classes": list(POSTURES),
+                "float32_inputs": bool(self.float32_inputs), "training": self.training}
+        if self.kind == "forest":
+            own = {"counts": self.counts.astype(np.uint32)}
+        else:
+            own = {"leaf_value": self.leaf_value, "tree_class": self.tree_class.astype(np.int8),
+                   "bias": self.bias, "nan_left": self.nan_left}
         with open(p, "wb") as f:
             np.savez_compressed(f, meta=np.array(json.dumps(meta)),
                                 feature=self.feature.astype(np.int16),
                                 threshold=self.threshold, left=self.left.astype(np.int32),
                                 right=self.right.astype(np.int32),
-                                counts=self.counts.astype(np.uint32),
-                                roots=self.roots.astype(np.int32))
+                                roots=self.roots.astype(np.int32), **own)
         return p
 
     @classmethod
@@ -266,7 +310,6 @@ class PostureModel:
     @classmethod
     def _load_npz(cls, p):
         import zipfile
-        names = ("feature", "threshold", "left", "right", "counts", "roots")
         try:
             with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
                 if "meta" not in z.files:
@@ -274,6 +317,13 @@ class PostureModel:
                 meta = json.loads(str(z["meta"]))
                 if not isinstance(meta, dict) or meta.get("format") != cls.FORMAT:
                     raise PostureModelError(f"posture model {p}: not a {cls.FORMAT} file")
+                kind = meta.get("kind", "forest")
+                if kind not in cls.KINDS:
+                    raise PostureModelError(f"posture model {p}: kind {kind!r}, not one of "
+                                            f"{', '.join(cls.KINDS)}")
+                names = ("feature", "threshold", "left", "right", "roots") + (
+                    ("counts",) if kind == "forest" else ("leaf_value", "tree_class", "bias",
+                                                          "nan_left"))
                 missing = [k for k in names if k not in z.files]
                 if missing:
                     raise PostureModelError(f"posture model {p}: no {', '.join(missing)}")
@@ -283,12 +333,21 @@ class PostureModel:
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise PostureModelError(f"posture model {p}: not a readable NPZ file ({e})") from None
         inputs = cls._inputs(p, meta)
-        ints = ("feature", "left", "right", "counts", "roots")
+        ints = [k for k in ("feature", "left", "right", "counts", "roots", "tree_class")
+                if k in arrays]
+        floats = [k for k in ("threshold", "leaf_value", "bias") if k in arrays]
         if (not all(arrays[k].dtype.kind in "iu" for k in ints)
-                or arrays["threshold"].dtype.kind != "f"):
+                or not all(arrays[k].dtype.kind == "f" for k in floats)
+                or arrays.get("nan_left", np.zeros(0, bool)).dtype.kind != "b"):
             raise PostureModelError(f"posture model {p}: inconsistent tree arrays (types)")
-        return cls(**arrays, training=dict(meta.get("training") or {}),
-                   float32_inputs=bool(meta.get("float32_inputs", True)), inputs=inputs)
+        if kind == "boosting":
+            arrays["counts"] = None
+        try:
+            return cls(**arrays, training=dict(meta.get("training") or {}),
+                       float32_inputs=bool(meta.get("float32_inputs", True)), inputs=inputs,
+                       kind=kind)
+        except (ValueError, IndexError) as e:
+            raise PostureModelError(f"posture model {p}: inconsistent tree arrays ({e})") from None
 
     @staticmethod
     def _inputs(p, meta):
@@ -328,8 +387,16 @@ class PostureModel:
 
     def _check(self, p):
         n = self.nodes
-        ok = n > 0 and self.counts.shape == (n, len(POSTURES)) and all(
-            len(a) == n for a in (self.threshold, self.left, self.right))
+        if self.kind == "forest":
+            ok = self.counts.shape == (n, len(POSTURES))
+        else:
+            # the value table is only built from consistent arrays; no class scores +inf or
+            # NaN, and at least one can win
+            ok = (self.value is not None and self.bias.shape == (len(POSTURES),)
+                  and not np.isnan(self.bias).any() and (self.bias < np.inf).all()
+                  and np.isfinite(self.bias).any() and np.isfinite(self.leaf_value).all())
+        ok = ok and n > 0 and all(len(a) == n for a in (self.threshold, self.left, self.right,
+                                                        self.nan_left))
         ok = ok and len(self.roots) > 0 and self.roots[0] == 0 and (
             np.diff(self.roots) > 0).all() and self.roots[-1] < n
         if ok:
@@ -341,9 +408,10 @@ class PostureModel:
             # children lie after their node, inside its own tree: no loops, no jumps across
             for c in (self.left, self.right):
                 ok = ok and bool(((c > idx) & (c < tree_end))[inner].all())
-            ok = ok and bool(np.isfinite(self.threshold).all())
-            leaf = self.counts[~inner]
-            ok = ok and bool((leaf >= 0).all() and (leaf.sum(axis=1) > 0).all())
+            ok = ok and not bool(np.isnan(self.threshold).any())
+            if self.kind == "forest":
+                leaf = self.counts[~inner]
+                ok = ok and bool((leaf >= 0).all() and (leaf.sum(axis=1) > 0).all())
         if not ok:
             raise PostureModelError(f"posture model {p}: inconsistent tree arrays")
 
@@ -371,14 +439,22 @@ def postures(pmodel, world, conf, fps, joints=None):
 POSTURE_TREES = 50
 POSTURE_DEPTH = 0
 POSTURE_MIN_LEAF = 20
+#: Boosted trees (``kind="boosting"``): iterations (one tree per class each), the learning
+#: rate and the leaves of a tree at most.
+BOOST_ITERATIONS = 200
+BOOST_RATE = 0.1
+BOOST_LEAVES = 31
 
 
 def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
-                  min_leaf=POSTURE_MIN_LEAF, seed=0):
+                  min_leaf=POSTURE_MIN_LEAF, seed=0, kind="forest",
+                  iterations=BOOST_ITERATIONS, rate=BOOST_RATE, leaves=BOOST_LEAVES):
     """Learn the model on training frames ``X`` (features) with labels ``y`` (names): a
     random forest of ``trees`` trees (each on a bootstrap draw of the frames, testing the
     best of sqrt(n) of a frame's n features at each node), or with ``trees=1`` a single
-    decision tree on all frames and features."""
+    decision tree on all frames and features; ``kind="boosting"``: gradient-boosted trees
+    (``iterations`` rounds of one tree per class with at most ``leaves`` leaves, learning
+    rate ``rate``; ``trees`` is not used)."""
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
@@ -395,6 +471,11 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
         raise ValueError("a posture model needs trees >= 1, max_depth >= 0, min_leaf >= 1")
     idx = np.array([POSTURES.index(v) for v in y])
     depth = max_depth or None
+    if kind == "boosting":
+        return _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves,
+                               widths[X.shape[1]])
+    if kind != "forest":
+        raise ValueError(f"posture model kind {kind!r}: one of {PostureModel.KINDS}")
     if trees == 1:
         clf = DecisionTreeClassifier(max_depth=depth, min_samples_leaf=min_leaf,
                                      random_state=seed).fit(X, idx)
@@ -427,6 +508,55 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
                         roots, {"frames": int(len(X)), "trees": trees, "max_depth": max_depth,
                                 "min_leaf": min_leaf, "seed": seed},
                         inputs=widths[X.shape[1]])
+
+
+def _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves, inputs):
+    """:func:`train_posture`'s boosted trees: scikit-learn's histogram gradient boosting
+    (no early stopping, so no frame is held back), its trees copied into the model's arrays
+    with their thresholds, NaN directions and leaf values."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    if iterations < 1 or not rate > 0 or leaves < 2:
+        raise ValueError("boosted posture trees need iterations >= 1, rate > 0, leaves >= 2")
+    cols = np.unique(idx)
+    if len(cols) < 2:
+        raise ValueError(f"boosted posture trees need two classes at least, the frames hold "
+                         f"{[POSTURES[c] for c in cols]}")
+    clf = HistGradientBoostingClassifier(max_iter=iterations, learning_rate=rate,
+                                         max_leaf_nodes=leaves, max_depth=depth,
+                                         min_samples_leaf=min_leaf, early_stopping=False,
+                                         random_state=seed).fit(X, idx)
+    cols = np.asarray(clf.classes_, dtype=np.int64)
+    # two classes: one tree a round, its score the second class's against the first's 0
+    tree_cols = cols if len(cols) > 2 else cols[1:]
+    bias = np.full(len(POSTURES), -np.inf)
+    base = np.asarray(clf._baseline_prediction, dtype=np.float64).ravel()
+    if len(cols) == 2:
+        bias[cols] = [0.0, base[0]]
+    else:
+        bias[cols] = base
+    feature, threshold, left, right, nan_left, value, roots, tree_class = ([] for _ in range(8))
+    n = 0
+    for round_ in clf._predictors:
+        for k, pred in enumerate(round_):
+            nd = pred.nodes
+            leaf = nd["is_leaf"].astype(bool)
+            roots.append(n)
+            tree_class.append(tree_cols[k])
+            feature.append(np.where(leaf, -1, nd["feature_idx"]))
+            threshold.append(np.where(leaf, 0.0, nd["num_threshold"]))
+            left.append(np.where(leaf, -1, nd["left"].astype(np.int64) + n))
+            right.append(np.where(leaf, -1, nd["right"].astype(np.int64) + n))
+            nan_left.append(~leaf & nd["missing_go_to_left"].astype(bool))
+            value.append(np.where(leaf, nd["value"], 0.0))
+            n += len(nd)
+    cat = np.concatenate
+    return PostureModel(cat(feature), cat(threshold), cat(left), cat(right), None, roots,
+                        {"frames": int(len(X)), "kind": "boosting", "iterations": iterations,
+                         "rate": rate, "leaves": leaves, "max_depth": depth or 0,
+                         "min_leaf": min_leaf, "seed": seed},
+                        float32_inputs=False, inputs=inputs, kind="boosting",
+                        leaf_value=cat(value), tree_class=tree_class, bias=bias,
+                        nan_left=cat(nan_left))
 
 
 #: The mask top (:func:`mask_top`) is this percentile of the person pixels' heights: a robust

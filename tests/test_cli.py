@@ -184,6 +184,15 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
                  "--joint-model", str(jm), "--json", str(tmp_path / "pj.json")]) == 0
     q = json.loads((tmp_path / "pj.json").read_text())
     assert q["joint_model"] == str(jm) and q["frames"] == 3
+    # --boosting: boosted trees, written and read as such
+    pb = tmp_path / "pb.npz"
+    assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pb),
+                 "--boosting", "--iterations", "3", "--min-leaf", "1"]) == 0
+    pbm = PostureModel.load(pb)
+    assert pbm.kind == "boosting" and pbm.training["iterations"] == 3
+    assert main(["eval", "--task", "posture", "--data", str(data), "--posture-model", str(pb),
+                 "--json", str(tmp_path / "pb.json")]) == 0
+    assert json.loads((tmp_path / "pb.json").read_text())["frames"] == 3
     assert main(["eval", "--task", "all", "--data", str(data), "--json", str(out)]) == 0
     j = json.loads(out.read_text())
     assert set(j) == {"detection", "parts", "joints", "posture"}
@@ -370,6 +379,13 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
      "--per-frame is for train --task parts"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "a.npz", "b.npz",
       "--hidden", "8"], "--task joints --combine would ignore it"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--iterations", "5"],
+     "give them with --boosting"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--boosting",
+      "--trees", "5"], "--trees is the forest's"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--boosting",
+      "--rate", "0"], "--rate > 0"),
+    (["train", "--data", ".", "--out", "/tmp/m.json", "--boosting"], "--task posture"),
     (["train", "--task", "joints", "--out", "/tmp/j.npz", "--combine", "a.npz"],
      "two or more"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--combine", "a.npz",

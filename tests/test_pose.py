@@ -385,6 +385,89 @@ def test_posture_forest_votes_as_scikit_learn_does(tmp_path):
     assert (m.predict(X[2000:]) == y[2000:]).mean() > (one.predict(X[2000:]) == y[2000:]).mean()
 
 
+def test_boosted_posture_trees_score_as_scikit_learn_does(tmp_path):
+    """Boosted trees (``train_posture(kind="boosting")``) give scikit-learn's raw scores bit
+    for bit, NaN features included, before and after a save and load; a class the frames do
+    not hold never wins; two classes take scikit-learn's one-tree-a-round form."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    rng = np.random.default_rng(5)
+    X = rng.normal(0, 1, (3000, len(FEATURES)))
+    cls = np.array(POSTURES[:5])
+    noisy = np.abs(X[:, :3] + 0.8 * rng.normal(0, 1, (3000, 3)))
+    y = cls[(noisy.argmax(1) + (X[:, 3] > 0.5) * 2) % 5]
+    X[rng.uniform(size=X.shape) < 0.05] = np.nan
+    m = train_posture(X[:2000], y[:2000], kind="boosting", iterations=25, min_leaf=10, seed=3)
+    ref = HistGradientBoostingClassifier(max_iter=25, learning_rate=0.1, max_leaf_nodes=31,
+                                         min_samples_leaf=10, early_stopping=False,
+                                         random_state=3).fit(
+        X[:2000], [POSTURES.index(v) for v in y[:2000]])
+    raw = ref._raw_predict(X[2000:])
+    v = m.votes(X[2000:])
+    assert np.array_equal(v[:, ref.classes_], raw) and np.isneginf(v[:, 5:]).all()
+    want = np.asarray(POSTURES)[ref.predict(X[2000:])]
+    assert (m.predict(X[2000:]) == want).all() and m.trees == 25 * 5 and m.nan_left.any()
+    back = PostureModel.load(m.save(tmp_path / "b.npz"))
+    assert back.kind == "boosting" and np.array_equal(back.votes(X[2000:]), v)
+    # NaN directions matter: all sent right, the scores change
+    flipped = PostureModel.load(m.save(tmp_path / "b.npz"))
+    flipped.nan_left[:] = False
+    assert not np.array_equal(flipped.votes(X[2000:]), v)
+    yb = np.where(np.nan_to_num(X[:2000, 0]) > 0, "lying", "standing")
+    two = train_posture(X[:2000], yb, kind="boosting", iterations=10, min_leaf=10)
+    ref2 = HistGradientBoostingClassifier(max_iter=10, min_samples_leaf=10, early_stopping=False,
+                                          random_state=0).fit(
+        X[:2000], [POSTURES.index(v) for v in yb])
+    assert two.trees == 10 and (two.predict(X[2000:]) == np.asarray(POSTURES)[
+        ref2.predict(X[2000:])]).all()
+    with pytest.raises(ValueError, match="two classes"):
+        train_posture(X[:50], np.full(50, "lying"), kind="boosting")
+    with pytest.raises(ValueError, match="kind"):
+        train_posture(X[:50], y[:50], kind="svm")
+
+
+def _boosted_npz(path, **over):
+    """A boosted-trees NPZ file (two rounds on a clear rule) with ``over`` replacing arrays."""
+    rng = np.random.default_rng(6)
+    X = rng.uniform(0, 2, (200, len(FEATURES)))
+    y = np.where(X[:, 0] < 1, "lying", "standing")
+    train_posture(X, y, kind="boosting", iterations=2, min_leaf=5).save(path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update({k: v(arrays[k]) if callable(v) else v for k, v in over.items()})
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def _inf_leaf(v):
+    v = v.copy()
+    v[-1] = np.inf
+    return v
+
+
+@pytest.mark.parametrize("over, message", [
+    ({}, None),
+    ({"meta": np.array(json.dumps({"format": "pcnnpose-posture-forest", "kind": "svm"}))},
+     "kind 'svm'"),
+    ({"bias": np.full(len(POSTURES), -np.inf)}, "inconsistent"),
+    ({"bias": np.full(len(POSTURES), np.nan)}, "inconsistent"),
+    ({"bias": np.zeros(3)}, "inconsistent"),
+    ({"tree_class": np.array([9, 9], np.int8)}, "inconsistent"),
+    ({"tree_class": np.array([0], np.int8)}, "inconsistent"),
+    ({"leaf_value": np.array([0.5])}, "inconsistent"),
+    ({"leaf_value": _inf_leaf}, "inconsistent"),
+    ({"left": lambda v: np.where(v > 0, 0, v).astype(np.int32)}, "inconsistent"),
+    ({"nan_left": np.array([1, 2])}, "types"),
+])
+def test_bad_boosted_posture_files(tmp_path, over, message):
+    p = _boosted_npz(tmp_path / "b.npz", **over)
+    if message is None:
+        assert PostureModel.load(p).kind == "boosting"
+        return
+    with pytest.raises(PostureModelError, match=message):
+        PostureModel.load(p)
+
+
 def test_the_single_trees_json_file_still_loads(tmp_path):
     """The JSON tree shipped until session 23 loads, and predicts by its own rule: the
     feature, unrounded, at most the threshold goes left."""
