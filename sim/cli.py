@@ -214,7 +214,9 @@ def _sim_pose(rep, clip, params, frames):
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("joints (camera x, y, z in m: the joint model on the hardware's key-point sums), "
-          f"posture (from the key points{' and the joints' if pm.reads_joints else ''}), "
+          f"posture (from the key points{' and the joints' if pm.reads_joints else ''}"
+          + (f", {pm.delay} frames ahead: live, known {pm.delay} frames late" if pm.delay
+             else "") + "), "
           "key points present:")
     print(f"{'frame':>5}  {'posture':<12} " + " ".join(f"{n:>17}" for n in show)
           + "  parts")
@@ -496,11 +498,13 @@ def _cross_fit_settings(args):
 
 def _train_posture(args):
     from .pose_eval import clip_poses, posture_data
-    from .posture import train_posture
+    from .posture import MAX_DELAY, train_posture
     if args.trees < 1 or args.max_depth < 0 or args.min_leaf < 1:
         raise UsageError("--trees and --min-leaf must be >= 1, --max-depth >= 0 (0: no limit)")
     if args.iterations < 1 or not args.rate > 0 or args.max_leaves < 2:
         raise UsageError("--iterations must be >= 1, --rate > 0, --max-leaves >= 2")
+    if not 0 <= args.delay <= MAX_DELAY:
+        raise UsageError(f"--delay must be 0 to {MAX_DELAY} frames, not {args.delay}")
     if Path(args.out).suffix.lower() != ".npz":
         raise UsageError(f"--out {args.out}: a posture model is an NPZ file (give P.npz)")
     hidden, epochs = _cross_fit_settings(args) if args.joints else (None, None)
@@ -519,13 +523,14 @@ def _train_posture(args):
         record = {"cross_fit": 2, "hidden": list(hidden), "epochs": epochs, "mirror": True,
                   "seed": args.seed + 1, "first_half_clips": int(half.sum()),
                   "seconds": round(time.time() - t, 1)}
-    X, y = posture_data(items, joints)
+    X, y = posture_data(items, joints, args.delay)
     t = time.time()
     try:
         pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth,
                            min_leaf=args.min_leaf, seed=args.seed,
                            kind="boosting" if args.boosting else "forest",
-                           iterations=args.iterations, rate=args.rate, leaves=args.max_leaves)
+                           iterations=args.iterations, rate=args.rate, leaves=args.max_leaves,
+                           delay=args.delay)
     except ValueError as e:
         raise UsageError(str(e)) from None
     pm.training.update({"data": [str(d) for d in args.data], "held_out_motions": held,
@@ -536,6 +541,8 @@ def _train_posture(args):
     path = pm.save(args.out)
     kind = ("one tree" if pm.trees == 1 else f"a forest of {pm.trees} trees"
             if pm.kind == "forest" else f"{pm.trees} boosted trees ({args.iterations} rounds)")
+    if pm.delay:
+        kind += f", {pm.delay} frames of look-ahead"
     print(f"wrote {path}: posture model, {kind}, {pm.nodes} nodes ({pm.leaves} leaves), from "
           f"{len(X)} frames of {len(clips)} training clip(s), fitted in "
           f"{pm.training['fit_seconds']} s")
@@ -618,6 +625,7 @@ _TRAIN_OPTIONS = {
     "iterations": ("--iterations", ("posture", "posture --joints")),
     "rate": ("--rate", ("posture", "posture --joints")),
     "max_leaves": ("--max-leaves", ("posture", "posture --joints")),
+    "delay": ("--delay", ("posture", "posture --joints")),
     "lag": ("--lag", ("joints",)),
     "alpha": ("--alpha", ("joints",)),
     "mirror": ("--mirror/--no-mirror", ("joints",)),
@@ -665,7 +673,7 @@ def _train_options(args):
     defaults = {"layers": 6, "per_frame": 300, "trees": POSTURE_TREES,
                 "max_depth": POSTURE_DEPTH, "min_leaf": POSTURE_MIN_LEAF, "alpha": ALPHA,
                 "mirror": MIRROR, "iterations": BOOST_ITERATIONS, "rate": BOOST_RATE,
-                "max_leaves": BOOST_LEAVES}
+                "max_leaves": BOOST_LEAVES, "delay": 0}
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -1157,6 +1165,10 @@ def build_parser():
                    f"learning rate (default {BOOST_RATE})")
     p.add_argument("--max-leaves", type=int, default=None, help="posture with --boosting: "
                    f"leaves of a tree at most (default {BOOST_LEAVES})")
+    p.add_argument("--delay", type=int, default=None, metavar="N", help="posture: a "
+                   "look-ahead of N frames: a frame's posture also reads the features of the "
+                   "frame N later, so a live stream knows it N frames late (default 0; the "
+                   "shipped model: 4)")
     p.add_argument("--joints", action="store_true", help="posture: also learn from the "
                    "joints of a joint model, cross-fitted: two perceptrons (--hidden, mirror "
                    "images, --epochs, default 30), each trained on half of the training clips "

@@ -278,17 +278,18 @@ def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progre
     return out
 
 
-def posture_data(items, joints=None):
+def posture_data(items, joints=None, delay=0):
     """``(X, y)``: posture features and labels of every frame of ``items`` [(clip,
     ClipPose)] (the training set of the posture model); with ``joints`` (world joints of each
-    clip, ``sim.joints.cross_fit``) the joints' features too."""
+    clip, ``sim.joints.cross_fit``) the joints' features too; with ``delay``, a look-ahead of
+    that many frames (``sim.posture.posture_inputs``)."""
     from .posture import posture_inputs
     X, y = [], []
     for k, (clip, pose) in enumerate(items):
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
         X.append(posture_inputs(pose.world, pose.conf, pose.fps,
-                                None if joints is None else joints[k]))
+                                None if joints is None else joints[k], delay))
         y.append(np.asarray(clip.posture))
     return np.concatenate(X), np.concatenate(y)
 

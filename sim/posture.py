@@ -28,7 +28,8 @@ __all__ = ["POSTURES", "FEATURES", "BASE_FEATURES", "CHANGE_FRAMES", "features",
            "PostureModel", "PostureModelError",
            "train_posture", "default_posture_path", "POSTURE_TREES", "POSTURE_DEPTH",
            "POSTURE_MIN_LEAF", "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge",
-           "EDGE_PX", "upper_height", "UPPER_BODY", "postures", "NO_PERSON"]
+           "EDGE_PX", "upper_height", "UPPER_BODY", "postures", "NO_PERSON",
+           "AHEAD", "ahead", "MAX_DELAY", "POSTURE_DELAY"]
 
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
@@ -46,6 +47,19 @@ JOINT_FEATURES = tuple(f"joints_{name}" for name in FEATURES)
 #: The feature sets a posture model can read: the key points' and the joints' (since session
 #: 27), the key points' (sessions 24-26), the 14 base features (before session 24).
 INPUT_SETS = (FEATURES + JOINT_FEATURES, FEATURES, BASE_FEATURES)
+#: A model with a look-ahead of ``delay`` frames (since session 29) reads, after its set's
+#: features of frame ``k``, the same of frame ``k + delay`` under these names: frame ``k``'s
+#: posture is known ``delay`` frames late (docs/keypoints.md 4).
+AHEAD = "_ahead"
+#: The longest look-ahead a model may have, in frames (a second at 30 frames a second).
+MAX_DELAY = 30
+#: The shipped model's look-ahead (chosen on two validation renders, docs/keypoints.md 4).
+POSTURE_DELAY = 4
+
+
+def ahead(names):
+    """The look-ahead features' names of the feature set ``names``."""
+    return tuple(f"{name}{AHEAD}" for name in names)
 
 #: A part has a key point when its weight sum reaches this (one full-weight pixel).
 MIN_CONF = 255
@@ -137,11 +151,18 @@ def joint_features(joints, fps):
     return features(np.where(ok[..., None], j, 0.0), np.where(ok, float(MIN_CONF), 0.0), fps)
 
 
-def posture_inputs(world, conf, fps, joints=None):
+def posture_inputs(world, conf, fps, joints=None, delay=0):
     """A clip's posture features: :func:`features` of its key points, then, with ``joints``
-    (world coordinates), :func:`joint_features`."""
+    (world coordinates), :func:`joint_features`; with a look-ahead of ``delay`` frames, then
+    the same again of frame ``k + delay`` (:data:`AHEAD`; the clip's last ``delay`` frames
+    read its last frame there, as a stream that ends does)."""
     x = features(world, conf, fps)
-    return x if joints is None else np.concatenate([x, joint_features(joints, fps)], axis=1)
+    if joints is not None:
+        x = np.concatenate([x, joint_features(joints, fps)], axis=1)
+    if delay:
+        later = np.minimum(np.arange(len(x)) + delay, len(x) - 1)
+        x = np.concatenate([x, x[later]], axis=1)
+    return x
 
 
 class PostureModelError(ValueError):
@@ -183,7 +204,9 @@ class PostureModel:
     #: scikit-learn's forests compare the features rounded to float32 (the old JSON tree and
     #: the boosted trees: not)
     float32_inputs: bool = True
-    #: the features the model reads: the first ``len(inputs)`` columns of :func:`features`
+    #: the features the model reads: the first ``len(inputs)`` columns of
+    #: :func:`posture_inputs` (with ``delay``: a set of :data:`INPUT_SETS`, then its
+    #: :func:`ahead` names)
     inputs: tuple = FEATURES
     kind: str = "forest"
     #: boosting: each node's value (a leaf's), each tree's class, the classes' start scores
@@ -192,6 +215,8 @@ class PostureModel:
     bias: np.ndarray = None
     #: where a NaN feature goes (None: right everywhere)
     nan_left: np.ndarray = None
+    #: the look-ahead in frames: frame ``k``'s posture reads frame ``k + delay`` too
+    delay: int = 0
 
     FORMAT = "pcnnpose-posture-forest"
     TREE_FORMAT = "pcnnpose-posture-tree"          # the single tree's JSON (read only)
@@ -201,6 +226,15 @@ class PostureModel:
     def __post_init__(self):
         if self.kind not in self.KINDS:
             raise ValueError(f"posture model kind {self.kind!r}: one of {self.KINDS}")
+        if not (isinstance(self.delay, int) and not isinstance(self.delay, bool)
+                and 0 <= self.delay <= MAX_DELAY):
+            raise ValueError(f"posture model delay {self.delay!r}: whole frames, 0 to "
+                             f"{MAX_DELAY}")
+        self.inputs = tuple(self.inputs)
+        if self.inputs not in [names + (ahead(names) if self.delay else ())
+                               for names in INPUT_SETS]:
+            raise ValueError(f"posture model: {len(self.inputs)} features that are not a "
+                             f"feature set {'with' if self.delay else 'without'} look-ahead")
         self.feature = np.asarray(self.feature, dtype=np.int64)
         self.threshold = np.asarray(self.threshold, dtype=np.float64)
         self.left = np.asarray(self.left, dtype=np.int64)
@@ -235,7 +269,7 @@ class PostureModel:
     def reads_joints(self):
         """Whether the model reads :data:`JOINT_FEATURES` (then :func:`postures` needs the
         joint model's joints)."""
-        return len(self.inputs) > len(FEATURES)
+        return JOINT_FEATURES[0] in self.inputs
 
     @property
     def nodes(self):
@@ -281,6 +315,8 @@ class PostureModel:
         meta = {"format": self.FORMAT, "version": 1 if self.kind == "forest" else 2,
                 "kind": self.kind, "features": list(self.inputs), "classes": list(POSTURES),
                 "float32_inputs": bool(self.float32_inputs), "training": self.training}
+        if self.delay:
+            meta.update(version=3, delay=self.delay)
         if self.kind == "forest":
             own = {"counts": self.counts.astype(np.uint32)}
         else:
@@ -332,7 +368,11 @@ class PostureModel:
             raise
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise PostureModelError(f"posture model {p}: not a readable NPZ file ({e})") from None
-        inputs = cls._inputs(p, meta)
+        delay = meta.get("delay", 0)
+        if not (type(delay) is int and 0 <= delay <= MAX_DELAY):
+            raise PostureModelError(f"posture model {p}: delay {delay!r}, not whole frames "
+                                    f"0 to {MAX_DELAY}")
+        inputs = cls._inputs(p, meta, delay)
         ints = [k for k in ("feature", "left", "right", "counts", "roots", "tree_class")
                 if k in arrays]
         floats = [k for k in ("threshold", "leaf_value", "bias") if k in arrays]
@@ -345,16 +385,18 @@ class PostureModel:
         try:
             return cls(**arrays, training=dict(meta.get("training") or {}),
                        float32_inputs=bool(meta.get("float32_inputs", True)), inputs=inputs,
-                       kind=kind)
+                       kind=kind, delay=delay)
         except (ValueError, IndexError) as e:
             raise PostureModelError(f"posture model {p}: inconsistent tree arrays ({e})") from None
 
     @staticmethod
-    def _inputs(p, meta):
+    def _inputs(p, meta, delay=0):
         """The features a model file says it reads: :data:`FEATURES` then
         :data:`JOINT_FEATURES` (since session 27), :data:`FEATURES` alone (sessions 24-26), or
-        :data:`BASE_FEATURES` (the models before session 24)."""
+        :data:`BASE_FEATURES` (the models before session 24); with a look-ahead, then their
+        :func:`ahead` names."""
         for names in INPUT_SETS:
+            names = names + (ahead(names) if delay else ())
             if meta.get("features") == list(names) and meta.get("classes") == list(POSTURES):
                 return names
         raise PostureModelError(f"posture model {p}: made for other features or classes")
@@ -421,13 +463,16 @@ NO_PERSON = "none"
 
 
 def postures(pmodel, world, conf, fps, joints=None):
-    """Posture names of a clip's frames (:data:`NO_PERSON` where no part has a key point);
+    """Posture names of a clip's frames (:data:`NO_PERSON` where no part has a key point;
+    a model with a look-ahead reads frame ``k + delay`` for frame ``k``, so in a live stream
+    frame ``k``'s posture is known once frame ``k + delay`` is in);
     ``joints``: the joint model's world joints of the same frames, which a model that
     :attr:`~PostureModel.reads_joints` needs (others ignore them)."""
     if pmodel.reads_joints and joints is None:
         raise ValueError("this posture model reads the joint model's joints: give joints")
     out = pmodel.predict(posture_inputs(world, conf, fps,
-                                        joints if pmodel.reads_joints else None))
+                                        joints if pmodel.reads_joints else None,
+                                        pmodel.delay))
     out = out.astype("<U12")
     out[~(np.asarray(conf) >= MIN_CONF).any(axis=1)] = NO_PERSON
     return out
@@ -448,22 +493,28 @@ BOOST_LEAVES = 31
 
 def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
                   min_leaf=POSTURE_MIN_LEAF, seed=0, kind="forest",
-                  iterations=BOOST_ITERATIONS, rate=BOOST_RATE, leaves=BOOST_LEAVES):
+                  iterations=BOOST_ITERATIONS, rate=BOOST_RATE, leaves=BOOST_LEAVES, delay=0):
     """Learn the model on training frames ``X`` (features) with labels ``y`` (names): a
     random forest of ``trees`` trees (each on a bootstrap draw of the frames, testing the
     best of sqrt(n) of a frame's n features at each node), or with ``trees=1`` a single
     decision tree on all frames and features; ``kind="boosting"``: gradient-boosted trees
     (``iterations`` rounds of one tree per class with at most ``leaves`` leaves, learning
-    rate ``rate``; ``trees`` is not used)."""
+    rate ``rate``; ``trees`` is not used). ``delay``: the frames' features carry a look-ahead
+    of that many frames (:func:`posture_inputs` with ``delay``), which the model records."""
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
     X = np.asarray(X, dtype=np.float64)
-    widths = {len(names): names for names in INPUT_SETS}
+    if not (type(delay) is int and 0 <= delay <= MAX_DELAY):
+        raise ValueError(f"posture training: a look-ahead of 0 to {MAX_DELAY} whole frames, "
+                         f"not {delay!r}")
+    widths = {len(names) * (2 if delay else 1): names + (ahead(names) if delay else ())
+              for names in INPUT_SETS}
     if X.ndim != 2 or X.shape[1] not in widths or len(X) != len(y):
         raise ValueError(f"posture training: {X.shape} frames of features for {len(y)} "
                          f"labels; a frame has {len(FEATURES)} features (or the first "
-                         f"{len(BASE_FEATURES)}, or {len(FEATURES)} more of the joints)")
+                         f"{len(BASE_FEATURES)}, or {len(FEATURES)} more of the joints)"
+                         + (", twice with the look-ahead" if delay else ""))
     bad = set(np.unique(y)) - set(POSTURES)
     if bad:
         raise ValueError(f"posture labels not in {POSTURES}: {sorted(bad)}")
@@ -473,7 +524,7 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     depth = max_depth or None
     if kind == "boosting":
         return _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves,
-                               widths[X.shape[1]])
+                               widths[X.shape[1]], delay)
     if kind != "forest":
         raise ValueError(f"posture model kind {kind!r}: one of {PostureModel.KINDS}")
     if trees == 1:
@@ -506,11 +557,11 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     return PostureModel(np.concatenate(feature), np.concatenate(threshold),
                         np.concatenate(left), np.concatenate(right), np.concatenate(counts),
                         roots, {"frames": int(len(X)), "trees": trees, "max_depth": max_depth,
-                                "min_leaf": min_leaf, "seed": seed},
-                        inputs=widths[X.shape[1]])
+                                "min_leaf": min_leaf, "seed": seed, "delay": delay},
+                        inputs=widths[X.shape[1]], delay=delay)
 
 
-def _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves, inputs):
+def _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves, inputs, delay):
     """:func:`train_posture`'s boosted trees: scikit-learn's histogram gradient boosting
     (no early stopping, so no frame is held back), its trees copied into the model's arrays
     with their thresholds, NaN directions and leaf values."""
@@ -553,10 +604,10 @@ def _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves, inp
     return PostureModel(cat(feature), cat(threshold), cat(left), cat(right), None, roots,
                         {"frames": int(len(X)), "kind": "boosting", "iterations": iterations,
                          "rate": rate, "leaves": leaves, "max_depth": depth or 0,
-                         "min_leaf": min_leaf, "seed": seed},
+                         "min_leaf": min_leaf, "seed": seed, "delay": delay},
                         float32_inputs=False, inputs=inputs, kind="boosting",
                         leaf_value=cat(value), tree_class=tree_class, bias=bias,
-                        nan_left=cat(nan_left))
+                        nan_left=cat(nan_left), delay=delay)
 
 
 #: The mask top (:func:`mask_top`) is this percentile of the person pixels' heights: a robust

@@ -558,6 +558,82 @@ def test_a_posture_model_on_the_joints_reads_them(tmp_path):
     assert t.reads_joints and (t.predict(X) == y).mean() > 0.97
 
 
+def _ahead_stump(delay, col, thr=0.7):
+    from sim.posture import ahead
+    counts = np.zeros((3, len(POSTURES)), dtype=int)
+    counts[1, POSTURES.index("lying")] = counts[2, POSTURES.index("standing")] = 1
+    return PostureModel([col, -1, -1], [thr, 0, 0], [1, -1, -1], [2, -1, -1], counts, [0], {},
+                        inputs=FEATURES + ahead(FEATURES), delay=delay)
+
+
+def test_a_look_ahead_model_reads_the_frame_delay_frames_later(tmp_path):
+    """A model with a look-ahead of ``delay`` frames (``train --task posture --delay``) reads
+    the features of frame ``k + delay`` after frame ``k``'s (the clip's last frames: its last
+    frame's), keeps its delay through its file, and frame ``k``'s posture follows frame
+    ``k + delay`` and nothing later."""
+    from sim.posture import AHEAD, features, posture_inputs
+    rng = np.random.default_rng(5)
+    w, c = _track(1.0 + 0.3 * rng.uniform(size=10))
+    x = posture_inputs(w, c, 30.0, delay=3)
+    F = features(w, c, 30.0)
+    n = len(FEATURES)
+    assert x.shape == (10, 2 * n) and np.array_equal(x[:, :n], F)
+    assert np.array_equal(x[:6, n:], F[3:9]) and np.array_equal(x[7:, n:], F[[9, 9, 9]])
+    assert np.array_equal(posture_inputs(w, c, 30.0), F)
+    # a stump on the later frame's upper-body height
+    col = n + FEATURES.index("upper_z")
+    m = PostureModel.load(_ahead_stump(3, col).save(tmp_path / "a.npz"))
+    assert m.delay == 3 and m.inputs[n] == FEATURES[0] + AHEAD and not m.reads_joints
+    # low from frame 6 on; the 3-frame median sees it from frame 7, which frame 4 reads
+    w, c = _track(np.where(np.arange(10) < 6, 1.3, 0.3))
+    assert list(postures(m, w, c, 30.0)) == ["standing"] * 4 + ["lying"] * 6
+    # frames after k + 3 do not change frame k's posture
+    w, c = _track(np.where(np.arange(10) < 7, 1.3, 0.3))
+    for k in range(7):
+        w2 = w.copy()
+        w2[k + 4:, :, 2] = 0.3 if k < 6 else 1.3
+        assert list(postures(m, w2, c, 30.0)[:k + 1]) == list(postures(m, w, c, 30.0)[:k + 1])
+    # trained on look-ahead features, the model records its delay and reads them
+    X = rng.uniform(0, 2, (300, 2 * n))
+    y = np.where(X[:, col] < 0.6, "lying", "standing")
+    for kind in ("forest", "boosting"):
+        t = train_posture(X, y, trees=3, min_leaf=5, kind=kind, iterations=20, delay=2)
+        back = PostureModel.load(t.save(tmp_path / f"{kind}.npz"))
+        assert back.delay == 2 and back.training["delay"] == 2 and back.kind == kind
+        assert (back.predict(X) == y).mean() > 0.97
+    with pytest.raises(ValueError, match="features"):
+        train_posture(X[:, :n + 3], y, delay=2)      # not twice a feature set
+    with pytest.raises(ValueError, match="look-ahead"):
+        train_posture(X, y, delay=-1)
+    with pytest.raises(ValueError, match="look-ahead"):
+        PostureModel([0, -1, -1], [0.5, 0, 0], [1, -1, -1], [2, -1, -1],
+                     np.ones((3, len(POSTURES))), [0], {}, delay=2)   # features without it
+
+
+@pytest.mark.parametrize("delay, features, message", [
+    (-1, "ahead", "delay -1"),
+    (2.5, "ahead", "delay 2.5"),
+    ("4", "ahead", "delay '4'"),
+    (True, "ahead", "delay True"),
+    (31, "ahead", "delay 31"),
+    (3, "plain", "other features"),          # a delay, but features without the look-ahead
+    (0, "ahead", "other features"),          # look-ahead features, but no delay
+])
+def test_bad_look_ahead_files(tmp_path, delay, features, message):
+    from sim.posture import ahead
+    p = _ahead_stump(3, len(FEATURES) + 1).save(tmp_path / "a.npz")
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["delay"] = delay
+    meta["features"] = list(FEATURES + (ahead(FEATURES) if features == "ahead" else ()))
+    arrays["meta"] = np.array(json.dumps(meta))
+    with open(p, "wb") as f:
+        np.savez(f, **arrays)
+    with pytest.raises(PostureModelError, match=message):
+        PostureModel.load(p)
+
+
 def test_no_key_points_means_no_posture():
     m = _stump(0, 0.5, "lying", "standing")
     w, c = _track(np.full(5, 1.3))
