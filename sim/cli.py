@@ -1158,7 +1158,7 @@ def build_parser():
                    f"per leaf at least (default {POSTURE_MIN_LEAF})")
     p.add_argument("--boosting", action="store_true", help="posture: gradient-boosted trees "
                    "(scikit-learn's histogram boosting, exported) instead of the random "
-                   "forest (how the shipped model is trained since session 28)")
+                   "forest (how the shipped model is trained since session 29)")
     p.add_argument("--iterations", type=int, default=None, help="posture with --boosting: "
                    f"rounds, one tree per class each (default {BOOST_ITERATIONS})")
     p.add_argument("--rate", type=float, default=None, help="posture with --boosting: the "

@@ -712,15 +712,19 @@ def test_bad_posture_npz_files(tmp_path, case, message):
 
 
 def test_shipped_posture_model_loads():
-    """The shipped forest (session 27) reads the key points' features, their changes and the
-    same of the joints, learned from cross-fitted joints."""
-    from sim.posture import JOINT_FEATURES
+    """The shipped model (session 29): boosted trees with a look-ahead of 4 frames, reading
+    the key points' features, their changes and the same of the joints (learned from
+    cross-fitted joints), each of frame k and of frame k + 4."""
+    from sim.posture import JOINT_FEATURES, POSTURE_DELAY, ahead
     m = PostureModel.load()
-    assert len(m.feature) > 3 and m.training["frames"] > 1000 and m.trees == 50
-    assert m.inputs == FEATURES + JOINT_FEATURES and m.reads_joints
-    used = m.feature[m.feature >= 0]
+    assert m.kind == "boosting" and m.trees == 200 * len(POSTURES) and m.training["frames"] > 1000
+    assert m.delay == POSTURE_DELAY == 4
+    now = FEATURES + JOINT_FEATURES
+    assert m.inputs == now + ahead(now) and m.reads_joints
+    used = m.feature[m.feature >= 0] % len(now)
     assert ((used >= len(BASE_FEATURES)) & (used < len(FEATURES))).any()   # the changes
     assert (used >= len(FEATURES)).any() and (used < len(FEATURES)).any()  # joints, key points
+    assert (m.feature >= len(now)).any() and ((m.feature >= 0) & (m.feature < len(now))).any()
     assert m.training["joints"]["cross_fit"] == 2 and m.training["joints"]["epochs"] == 30
 
 
