@@ -523,7 +523,7 @@ def _train_posture(args):
         record = {"cross_fit": 2, "hidden": list(hidden), "epochs": epochs, "mirror": True,
                   "seed": args.seed + 1, "first_half_clips": int(half.sum()),
                   "seconds": round(time.time() - t, 1)}
-    X, y = posture_data(items, joints, args.delay)
+    X, y = posture_data(items, joints, args.delay, args.mask)
     t = time.time()
     try:
         pm = train_posture(X, y, trees=args.trees, max_depth=args.max_depth,
@@ -655,6 +655,9 @@ def _train_options(args):
                          "model: give them with --joints")
     if args.boosting and args.task != "posture":
         raise UsageError("--boosting trains boosted posture trees: give it with --task posture")
+    if args.mask and (args.task != "posture" or not args.joints or not args.boosting):
+        raise UsageError("--mask gives boosted posture trees on the joints the person mask's "
+                         "top: give it with --task posture --joints --boosting")
     if args.boosting and args.trees is not None:
         raise UsageError("--trees is the forest's: boosted trees grow --iterations rounds")
     given = [f for f, name in (("--iterations", "iterations"), ("--rate", "rate"),
@@ -1169,6 +1172,11 @@ def build_parser():
                    "look-ahead of N frames: a frame's posture also reads the features of the "
                    "frame N later, so a live stream knows it N frames late (default 0; the "
                    "shipped model: 4)")
+    p.add_argument("--mask", action="store_true", help="posture with --joints --boosting: "
+                   "also learn from the person mask's top (its height, above the upper body "
+                   "and the hands, at the image edge; the fall alarm's second view), which "
+                   "the model then reads from the mask the chip gives (how the shipped one "
+                   "is trained)")
     p.add_argument("--joints", action="store_true", help="posture: also learn from the "
                    "joints of a joint model, cross-fitted: two perceptrons (--hidden, mirror "
                    "images, --epochs, default 30), each trained on half of the training clips "

@@ -278,18 +278,23 @@ def clip_poses(clips, model: Model, roi="truth", params=DEFAULT, dp=None, progre
     return out
 
 
-def posture_data(items, joints=None, delay=0):
+def posture_data(items, joints=None, delay=0, mask=False):
     """``(X, y)``: posture features and labels of every frame of ``items`` [(clip,
     ClipPose)] (the training set of the posture model); with ``joints`` (world joints of each
-    clip, ``sim.joints.cross_fit``) the joints' features too; with ``delay``, a look-ahead of
-    that many frames (``sim.posture.posture_inputs``)."""
+    clip, ``sim.joints.cross_fit``) the joints' features too; with ``mask`` (and the joints),
+    the person mask's top's features; with ``delay``, a look-ahead of that many frames
+    (``sim.posture.posture_inputs``)."""
     from .posture import posture_inputs
     X, y = [], []
     for k, (clip, pose) in enumerate(items):
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
+        if mask and (pose.top is None or pose.top_edge is None):
+            raise ValueError(f"{pose.name or 'a clip'}: no person mask top for the mask's "
+                             "features")
         X.append(posture_inputs(pose.world, pose.conf, pose.fps,
-                                None if joints is None else joints[k], delay))
+                                None if joints is None else joints[k], delay,
+                                pose.top if mask else None, pose.top_edge if mask else None))
         y.append(np.asarray(clip.posture))
     return np.concatenate(X), np.concatenate(y)
 
@@ -313,8 +318,8 @@ def posture_eval(items, pmodel, alarm=None, jmodel=None):
         joints = (jmodel.predict_world(pose.world, pose.conf) if pmodel.reads_joints
                   else None)
         y.extend(np.asarray(clip.posture)[pose.lead_in:])
-        pred.extend(postures(pmodel, pose.world, pose.conf, pose.fps,
-                             joints)[pose.lead_in:])
+        pred.extend(postures(pmodel, pose.world, pose.conf, pose.fps, joints, pose.top,
+                             pose.top_edge)[pose.lead_in:])
         seen.extend(person_seen(clip, k) for k in range(pose.lead_in, clip.frames))
     y, pred, seen = np.asarray(y), np.asarray(pred), np.asarray(seen, dtype=bool)
     cols = POSTURES + (NO_PERSON,)
@@ -394,7 +399,7 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     jm = JointModel.load() if jmodel is None else jmodel
     joints_world = jm.predict_world(world, conf)
     pm = PostureModel.load() if pmodel is None else pmodel
-    posture = postures(pm, world, conf, fps, joints_world)
+    posture = postures(pm, world, conf, fps, joints_world, top, top_edge)
     alarm = FallAlarm() if alarm is None else alarm
     fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top, top_edge=top_edge)
     joints = camera.world_to_camera(joints_world.reshape(-1, 3)).reshape(joints_world.shape)

@@ -29,7 +29,8 @@ __all__ = ["POSTURES", "FEATURES", "BASE_FEATURES", "CHANGE_FRAMES", "features",
            "train_posture", "default_posture_path", "POSTURE_TREES", "POSTURE_DEPTH",
            "POSTURE_MIN_LEAF", "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge",
            "EDGE_PX", "upper_height", "UPPER_BODY", "postures", "NO_PERSON",
-           "AHEAD", "ahead", "MAX_DELAY", "POSTURE_DELAY"]
+           "AHEAD", "ahead", "MAX_DELAY", "POSTURE_DELAY",
+           "MASK_BASE", "MASK_FEATURES", "mask_features"]
 
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
@@ -44,9 +45,19 @@ FEATURES = BASE_FEATURES + tuple(f"{name}_change" for name in BASE_FEATURES)
 #: The same features of the joint model's joints (``sim.joints``), which a posture model may
 #: read after :data:`FEATURES` (the shipped one since session 27, docs/keypoints.md 4).
 JOINT_FEATURES = tuple(f"joints_{name}" for name in FEATURES)
-#: The feature sets a posture model can read: the key points' and the joints' (since session
-#: 27), the key points' (sessions 24-26), the 14 base features (before session 24).
-INPUT_SETS = (FEATURES + JOINT_FEATURES, FEATURES, BASE_FEATURES)
+#: Features of the person mask's top (:func:`mask_top`, :func:`mask_at_edge`), which a
+#: posture model may read after :data:`JOINT_FEATURES` (since session 29): the top's height,
+#: its height above the key points' and the joints' upper body and above the joints' higher
+#: hand, whether the mask touches the image edge; then the change of each since
+#: :data:`CHANGE_FRAMES` back. NaN where the mask is too small for a top.
+MASK_BASE = ("mask_top", "mask_top_over_upper", "mask_top_over_joints_upper",
+             "mask_top_over_joints_hand", "mask_at_edge")
+MASK_FEATURES = MASK_BASE + tuple(f"{name}_change" for name in MASK_BASE)
+#: The feature sets a posture model can read: the key points', the joints' and the mask's
+#: (since session 29), the key points' and the joints' (session 27), the key points'
+#: (sessions 24-26), the 14 base features (before session 24).
+INPUT_SETS = (FEATURES + JOINT_FEATURES + MASK_FEATURES, FEATURES + JOINT_FEATURES, FEATURES,
+              BASE_FEATURES)
 #: A model with a look-ahead of ``delay`` frames (since session 29) reads, after its set's
 #: features of frame ``k``, the same of frame ``k + delay`` under these names: frame ``k``'s
 #: posture is known ``delay`` frames late (docs/keypoints.md 4).
@@ -151,14 +162,35 @@ def joint_features(joints, fps):
     return features(np.where(ok[..., None], j, 0.0), np.where(ok, float(MIN_CONF), 0.0), fps)
 
 
-def posture_inputs(world, conf, fps, joints=None, delay=0):
+def mask_features(top, top_edge, x):
+    """(T, len(:data:`MASK_FEATURES`)) of the person mask's top ``top`` (T,) and edge flags
+    ``top_edge`` (T,), beside ``x``, the same frames' key-point and joint features."""
+    top = np.asarray(top, dtype=np.float64)
+    edge = np.asarray(top_edge, dtype=np.float64)
+    if top.shape != (len(x),) or edge.shape != (len(x),):
+        raise ValueError(f"mask top {top.shape} and edge {edge.shape}: one per frame of "
+                         f"{len(x)}")
+    n = len(FEATURES)
+    up = FEATURES.index("upper_z")
+    base = np.stack([top, top - x[:, up], top - x[:, n + up],
+                     top - x[:, n + FEATURES.index("hand_z")], edge], axis=1)
+    back = np.maximum(np.arange(len(base)) - CHANGE_FRAMES, 0)
+    return np.concatenate([base, base - base[back]], axis=1)
+
+
+def posture_inputs(world, conf, fps, joints=None, delay=0, top=None, top_edge=None):
     """A clip's posture features: :func:`features` of its key points, then, with ``joints``
-    (world coordinates), :func:`joint_features`; with a look-ahead of ``delay`` frames, then
-    the same again of frame ``k + delay`` (:data:`AHEAD`; the clip's last ``delay`` frames
-    read its last frame there, as a stream that ends does)."""
+    (world coordinates), :func:`joint_features`, then with the person mask's ``top`` and
+    ``top_edge`` (they need the joints), :func:`mask_features`; with a look-ahead of
+    ``delay`` frames, then the same again of frame ``k + delay`` (:data:`AHEAD`; the clip's
+    last ``delay`` frames read its last frame there, as a stream that ends does)."""
     x = features(world, conf, fps)
     if joints is not None:
         x = np.concatenate([x, joint_features(joints, fps)], axis=1)
+    if top is not None or top_edge is not None:
+        if joints is None or top is None or top_edge is None:
+            raise ValueError("the mask's features need the joints, the top and the edge flags")
+        x = np.concatenate([x, mask_features(top, top_edge, x)], axis=1)
     if delay:
         later = np.minimum(np.arange(len(x)) + delay, len(x) - 1)
         x = np.concatenate([x, x[later]], axis=1)
@@ -270,6 +302,12 @@ class PostureModel:
         """Whether the model reads :data:`JOINT_FEATURES` (then :func:`postures` needs the
         joint model's joints)."""
         return JOINT_FEATURES[0] in self.inputs
+
+    @property
+    def reads_mask(self):
+        """Whether the model reads :data:`MASK_FEATURES` (then :func:`postures` needs the
+        person mask's top and edge flags)."""
+        return MASK_FEATURES[0] in self.inputs
 
     @property
     def nodes(self):
@@ -462,17 +500,24 @@ class PostureModel:
 NO_PERSON = "none"
 
 
-def postures(pmodel, world, conf, fps, joints=None):
+def postures(pmodel, world, conf, fps, joints=None, top=None, top_edge=None):
     """Posture names of a clip's frames (:data:`NO_PERSON` where no part has a key point;
     a model with a look-ahead reads frame ``k + delay`` for frame ``k``, so in a live stream
     frame ``k``'s posture is known once frame ``k + delay`` is in);
     ``joints``: the joint model's world joints of the same frames, which a model that
-    :attr:`~PostureModel.reads_joints` needs (others ignore them)."""
+    :attr:`~PostureModel.reads_joints` needs (others ignore them); ``top``, ``top_edge``: the
+    person mask's top and edge flags (:func:`mask_top`, :func:`mask_at_edge`), which a model
+    that :attr:`~PostureModel.reads_mask` needs."""
     if pmodel.reads_joints and joints is None:
         raise ValueError("this posture model reads the joint model's joints: give joints")
+    if pmodel.reads_mask and (top is None or top_edge is None):
+        raise ValueError("this posture model reads the person mask's top: give top and "
+                         "top_edge")
+    mask = pmodel.reads_mask
     out = pmodel.predict(posture_inputs(world, conf, fps,
                                         joints if pmodel.reads_joints else None,
-                                        pmodel.delay))
+                                        pmodel.delay, top if mask else None,
+                                        top_edge if mask else None))
     out = out.astype("<U12")
     out[~(np.asarray(conf) >= MIN_CONF).any(axis=1)] = NO_PERSON
     return out
@@ -513,7 +558,8 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     if X.ndim != 2 or X.shape[1] not in widths or len(X) != len(y):
         raise ValueError(f"posture training: {X.shape} frames of features for {len(y)} "
                          f"labels; a frame has {len(FEATURES)} features (or the first "
-                         f"{len(BASE_FEATURES)}, or {len(FEATURES)} more of the joints)"
+                         f"{len(BASE_FEATURES)}, or {len(FEATURES)} more of the joints, "
+                         f"then {len(MASK_FEATURES)} of the mask)"
                          + (", twice with the look-ahead" if delay else ""))
     bad = set(np.unique(y)) - set(POSTURES)
     if bad:
@@ -522,6 +568,9 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
         raise ValueError("a posture model needs trees >= 1, max_depth >= 0, min_leaf >= 1")
     idx = np.array([POSTURES.index(v) for v in y])
     depth = max_depth or None
+    if kind == "forest" and MASK_FEATURES[0] in widths[X.shape[1]]:
+        raise ValueError("the mask's features are for boosted trees (kind='boosting'): a "
+                         "forest's file keeps no direction for their NaN")
     if kind == "boosting":
         return _train_boosting(X, idx, depth, min_leaf, seed, iterations, rate, leaves,
                                widths[X.shape[1]], delay)

@@ -187,9 +187,11 @@ def test_eval_joints_posture_all_and_train_posture(tmp_path, capsys):
     # --boosting: boosted trees, written and read as such
     pb = tmp_path / "pb.npz"
     assert main(["train", "--task", "posture", "--data", str(data), "--out", str(pb),
-                 "--boosting", "--iterations", "3", "--min-leaf", "1", "--delay", "2"]) == 0
+                 "--boosting", "--iterations", "3", "--min-leaf", "1", "--delay", "2",
+                 "--joints", "--mask", "--hidden", "8", "--epochs", "2"]) == 0
     pbm = PostureModel.load(pb)
     assert pbm.kind == "boosting" and pbm.training["iterations"] == 3 and pbm.delay == 2
+    assert pbm.reads_mask and pbm.reads_joints
     assert main(["eval", "--task", "posture", "--data", str(data), "--posture-model", str(pb),
                  "--json", str(tmp_path / "pb.json")]) == 0
     assert json.loads((tmp_path / "pb.json").read_text())["frames"] == 3
@@ -386,6 +388,12 @@ def test_eval_detection_writes_the_json_fields(tmp_path, capsys):
     (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--boosting",
       "--rate", "0"], "--rate > 0"),
     (["train", "--data", ".", "--out", "/tmp/m.json", "--boosting"], "--task posture"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--joints",
+      "--mask"], "--mask gives boosted posture trees"),
+    (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--boosting",
+      "--mask"], "give it with --task posture --joints --boosting"),
+    (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--mask"],
+     "--mask gives"),
     (["train", "--task", "joints", "--data", ".", "--out", "/tmp/j.npz", "--delay", "4"],
      "--delay is for train --task posture"),
     (["train", "--task", "posture", "--data", ".", "--out", "/tmp/p.npz", "--delay", "-1"],

@@ -634,6 +634,52 @@ def test_bad_look_ahead_files(tmp_path, delay, features, message):
         PostureModel.load(p)
 
 
+def test_a_posture_model_on_the_mask_top_reads_it(tmp_path):
+    """A model on the person mask's top too (``train --task posture --joints --boosting
+    --mask``) says so, needs the top and the edge flags, and follows them: here a stump on the
+    top's height above the joints' higher hand, which tells raised arms from the key points'
+    and joints' standing pose."""
+    from sim.posture import JOINT_FEATURES, MASK_FEATURES, mask_features, posture_inputs
+    now = FEATURES + JOINT_FEATURES + MASK_FEATURES
+    col = now.index("mask_top_over_joints_hand")
+    counts = np.zeros((3, len(POSTURES)), dtype=int)
+    counts[1, POSTURES.index("arms_raised")] = counts[2, POSTURES.index("standing")] = 1
+    m = PostureModel([col, -1, -1], [0.3, 0, 0], [1, -1, -1], [2, -1, -1], counts, [0], {},
+                     inputs=now)
+    back = PostureModel.load(m.save(tmp_path / "m.npz"))
+    assert back.reads_mask and back.reads_joints and back.inputs == now
+    assert not _stump(0, 0.5, "lying", "standing").reads_mask
+    w, c = _track(np.full(6, 1.3))
+    top = np.array([2.2, 2.2, 0.8, 0.8, np.nan, 0.8])   # far above the hands (0.65), then not
+    edge = np.zeros(6, bool)
+    with pytest.raises(ValueError, match="mask's top"):
+        postures(back, w, c, 30.0, w)
+    got = postures(back, w, c, 30.0, w, top, edge)
+    # a NaN top (too small a mask) goes right: this node keeps no NaN direction
+    assert list(got) == ["standing"] * 2 + ["arms_raised"] * 2 + ["standing", "arms_raised"]
+    x = posture_inputs(w, c, 30.0, w)
+    f = mask_features(top, edge, x)
+    assert f.shape == (6, len(MASK_FEATURES))
+    hand = x[:, len(FEATURES) + FEATURES.index("hand_z")]
+    assert np.allclose(f[:4, MASK_FEATURES.index("mask_top_over_joints_hand")],
+                       top[:4] - hand[:4])
+    assert np.isnan(f[4]).sum() == 8                  # all but the edge flag and its change
+    assert f[5, MASK_FEATURES.index("mask_top_change")] == 0.8 - 2.2
+    assert posture_inputs(w, c, 30.0, w, 2, top, edge).shape == (6, 2 * len(now))
+    with pytest.raises(ValueError, match="need the joints"):
+        posture_inputs(w, c, 30.0, None, 0, top, edge)
+    with pytest.raises(ValueError, match="one per frame"):
+        mask_features(top[:3], edge, x)
+    # boosted trees learn from them; a forest, whose file keeps no NaN direction, may not
+    X = np.random.default_rng(4).uniform(0, 2, (300, len(now)))
+    X[::9, col] = np.nan
+    y = np.where(X[:, col] > 0.8, "arms_raised", "standing")
+    t = train_posture(X, y, kind="boosting", iterations=20, min_leaf=5)
+    assert t.reads_mask and (t.predict(X) == y).mean() > 0.97
+    with pytest.raises(ValueError, match="boosted trees"):
+        train_posture(X, y, trees=3)
+
+
 def test_no_key_points_means_no_posture():
     m = _stump(0, 0.5, "lying", "standing")
     w, c = _track(np.full(5, 1.3))
