@@ -315,6 +315,9 @@ def posture_eval(items, pmodel, alarm=None, jmodel=None):
     for clip, pose in items:
         if clip.posture is None:
             raise ValueError("posture needs clips with posture labels")
+        if pmodel.reads_mask and (pose.top is None or pose.top_edge is None):
+            raise ValueError(f"{pose.name or 'a clip'}: no person mask top, which the posture "
+                             "model reads")
         joints = (jmodel.predict_world(pose.world, pose.conf) if pmodel.reads_joints
                   else None)
         y.extend(np.asarray(clip.posture)[pose.lead_in:])

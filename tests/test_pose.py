@@ -759,17 +759,18 @@ def test_bad_posture_npz_files(tmp_path, case, message):
 
 def test_shipped_posture_model_loads():
     """The shipped model (session 29): boosted trees with a look-ahead of 4 frames, reading
-    the key points' features, their changes and the same of the joints (learned from
-    cross-fitted joints), each of frame k and of frame k + 4."""
-    from sim.posture import JOINT_FEATURES, POSTURE_DELAY, ahead
+    the key points' features, their changes, the same of the joints (learned from
+    cross-fitted joints) and the person mask's top, each of frame k and of frame k + 4."""
+    from sim.posture import JOINT_FEATURES, MASK_FEATURES, POSTURE_DELAY, ahead
     m = PostureModel.load()
     assert m.kind == "boosting" and m.trees == 200 * len(POSTURES) and m.training["frames"] > 1000
     assert m.delay == POSTURE_DELAY == 4
-    now = FEATURES + JOINT_FEATURES
-    assert m.inputs == now + ahead(now) and m.reads_joints
+    now = FEATURES + JOINT_FEATURES + MASK_FEATURES
+    assert m.inputs == now + ahead(now) and m.reads_joints and m.reads_mask
     used = m.feature[m.feature >= 0] % len(now)
     assert ((used >= len(BASE_FEATURES)) & (used < len(FEATURES))).any()   # the changes
     assert (used >= len(FEATURES)).any() and (used < len(FEATURES)).any()  # joints, key points
+    assert (used >= len(FEATURES) + len(JOINT_FEATURES)).any()             # the mask
     assert (m.feature >= len(now)).any() and ((m.feature >= 0) & (m.feature < len(now))).any()
     assert m.training["joints"]["cross_fit"] == 2 and m.training["joints"]["epochs"] == 30
 
@@ -818,7 +819,8 @@ def test_fall_recall_lists_the_clips_that_start_mid_fall():
             post[first + 3:] = "lying"
         truth = ClipTruth(np.zeros((T, N_PARTS, 3)), None, np.ones(T, bool), post, INTR, T)
         pose = ClipPose(np.full((T, N_PARTS, 3), np.nan), np.zeros((T, N_PARTS)),
-                        np.full((T, N_PARTS, 3), np.nan), np.zeros(T), 0, fps, name=name)
+                        np.full((T, N_PARTS, 3), np.nan), np.zeros(T), 0, fps, name=name,
+                        top=np.full(T, np.nan), top_edge=np.zeros(T, bool))
         items.append((truth, pose))
     order = iter(clips.values())
 
