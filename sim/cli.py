@@ -214,7 +214,8 @@ def _sim_pose(rep, clip, params, frames):
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("joints (camera x, y, z in m: the joint model on the hardware's key-point sums), "
-          f"posture (from the key points{' and the joints' if pm.reads_joints else ''}"
+          f"posture (from the key points{', the joints' if pm.reads_joints else ''}"
+          f"{', the mask top' if pm.reads_mask else ''}"
           + (f", {pm.delay} frames ahead: live, known {pm.delay} frames late" if pm.delay
              else "") + "), "
           "key points present:")
