@@ -392,7 +392,8 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     ``kp`` (camera m), ``world``, ``present``, ``posture``, ``alarms``
     (frame positions where the fall alarm fired), and the joint model's (``jmodel``, default
     the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels); a posture
-    model that reads the joints (the shipped one since session 27) reads these."""
+    model that reads the joints (the shipped one since session 27) reads these, and one that
+    reads the mask's top (the shipped one since session 29) needs ``top`` and ``top_edge``."""
     from .joints import JointModel
     from .posture import FallAlarm, PostureModel, cut_by_edge, postures
     i = intrinsics
