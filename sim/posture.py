@@ -72,6 +72,11 @@ def ahead(names):
     """The look-ahead features' names of the feature set ``names``."""
     return tuple(f"{name}{AHEAD}" for name in names)
 
+
+def _whole_delay(delay):
+    """Whether ``delay`` is a look-ahead a model may have: whole frames, 0 to MAX_DELAY."""
+    return type(delay) is int and 0 <= delay <= MAX_DELAY
+
 #: A part has a key point when its weight sum reaches this (one full-weight pixel).
 MIN_CONF = 255
 #: A frame sees the person well with at least this many parts present.
@@ -258,8 +263,7 @@ class PostureModel:
     def __post_init__(self):
         if self.kind not in self.KINDS:
             raise ValueError(f"posture model kind {self.kind!r}: one of {self.KINDS}")
-        if not (isinstance(self.delay, int) and not isinstance(self.delay, bool)
-                and 0 <= self.delay <= MAX_DELAY):
+        if not _whole_delay(self.delay):
             raise ValueError(f"posture model delay {self.delay!r}: whole frames, 0 to "
                              f"{MAX_DELAY}")
         self.inputs = tuple(self.inputs)
@@ -407,7 +411,7 @@ class PostureModel:
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise PostureModelError(f"posture model {p}: not a readable NPZ file ({e})") from None
         delay = meta.get("delay", 0)
-        if not (type(delay) is int and 0 <= delay <= MAX_DELAY):
+        if not _whole_delay(delay):
             raise PostureModelError(f"posture model {p}: delay {delay!r}, not whole frames "
                                     f"0 to {MAX_DELAY}")
         inputs = cls._inputs(p, meta, delay)
@@ -429,8 +433,9 @@ class PostureModel:
 
     @staticmethod
     def _inputs(p, meta, delay=0):
-        """The features a model file says it reads: :data:`FEATURES` then
-        :data:`JOINT_FEATURES` (since session 27), :data:`FEATURES` alone (sessions 24-26), or
+        """The features a model file says it reads, one of :data:`INPUT_SETS`: with
+        :data:`MASK_FEATURES` after :data:`FEATURES` and :data:`JOINT_FEATURES` (since session
+        29), those two (session 27), :data:`FEATURES` alone (sessions 24-26), or
         :data:`BASE_FEATURES` (the models before session 24); with a look-ahead, then their
         :func:`ahead` names."""
         for names in INPUT_SETS:
@@ -550,7 +555,7 @@ def train_posture(X, y, trees=POSTURE_TREES, max_depth=POSTURE_DEPTH,
     from sklearn.tree import DecisionTreeClassifier
     y = np.asarray(y)
     X = np.asarray(X, dtype=np.float64)
-    if not (type(delay) is int and 0 <= delay <= MAX_DELAY):
+    if not _whole_delay(delay):
         raise ValueError(f"posture training: a look-ahead of 0 to {MAX_DELAY} whole frames, "
                          f"not {delay!r}")
     widths = {len(names) * (2 if delay else 1): names + (ahead(names) if delay else ())

@@ -587,11 +587,12 @@ def test_a_look_ahead_model_reads_the_frame_delay_frames_later(tmp_path):
     # low from frame 6 on; the 3-frame median sees it from frame 7, which frame 4 reads
     w, c = _track(np.where(np.arange(10) < 6, 1.3, 0.3))
     assert list(postures(m, w, c, 30.0)) == ["standing"] * 4 + ["lying"] * 6
-    # frames after k + 3 do not change frame k's posture
+    # frames after k + 3 do not change frame k's posture (from k = 6 on, none is left to
+    # change)
     w, c = _track(np.where(np.arange(10) < 7, 1.3, 0.3))
-    for k in range(7):
+    for k in range(6):
         w2 = w.copy()
-        w2[k + 4:, :, 2] = 0.3 if k < 6 else 1.3
+        w2[k + 4:, :, 2] = 0.3
         assert list(postures(m, w2, c, 30.0)[:k + 1]) == list(postures(m, w, c, 30.0)[:k + 1])
     # trained on look-ahead features, the model records its delay and reads them
     X = rng.uniform(0, 2, (300, 2 * n))
