@@ -191,10 +191,10 @@ def _sim_pose(rep, clip, params, frames):
 
     from golden.tree import PART_NAMES
 
-    from .camera import Intrinsics
+    from .camera import Intrinsics, SensorModel
     from .joints import JointModel, JointModelError
-    from .pose_eval import camera_of, stream_pose, sums_of_summary
-    from .posture import PostureModel, PostureModelError, mask_at_edge, mask_top
+    from .pose_eval import camera_of, max_range_of, stream_pose, sums_of_summary
+    from .posture import PostureModel, PostureModelError, mask_at_edge, mask_at_range, mask_top
     try:
         pm = PostureModel.load()
         jm = JointModel.load()
@@ -202,15 +202,17 @@ def _sim_pose(rep, clip, params, frames):
         raise UsageError(str(e)) from None
     if clip is not None:
         intr, cam, fps = clip.intrinsics, camera_of(clip), float(clip.meta.get("fps", 30.0))
+        max_range = max_range_of(clip)
     else:
         from .camera import Camera
         intr = Intrinsics.from_fov(params.width, params.height)
-        cam, fps = Camera(intrinsics=intr), 30.0
+        cam, fps, max_range = Camera(intrinsics=intr), 30.0, SensorModel.max_range_m
     sums = [sums_of_summary(f.hw) for f in rep.frames]
     depth = np.stack([frames[f.index] for f in rep.frames])
     person = np.stack([f.hw["person"].astype(bool) for f in rep.frames])
     pose = stream_pose(sums, intr, cam, fps, params, pm, top=mask_top(depth, person, intr, cam),
-                       top_edge=mask_at_edge(person, depth), jmodel=jm)
+                       top_edge=mask_at_edge(person, depth), jmodel=jm,
+                       top_range=mask_at_range(depth, person, intr, max_range))
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("joints (camera x, y, z in m: the joint model on the hardware's key-point sums), "

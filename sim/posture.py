@@ -705,6 +705,37 @@ def mask_at_edge(mask, depth=None):
         axis=(1, 2))
 
 
+#: A mask whose valid pixels' median radial range is this close (m) to the camera's range
+#: limit is at the range limit (:func:`mask_at_range`).
+RANGE_MARGIN_M = 0.5
+
+
+def mask_at_range(depth, mask, intrinsics, max_range_m):
+    """(T,) bool: the median radial range of the person mask's valid pixels (``mask``
+    (T, H, W) bool, ``depth`` (T, H, W) mm) is within ``RANGE_MARGIN_M`` of the camera's
+    ``max_range_m`` (the SR4000's 5 m), so part of the person may lie beyond it, reported
+    invalid: the top may be where the range ends, not where the person does
+    (:class:`FallAlarm`). False where the mask has fewer than ``TOP_MIN_PIXELS`` valid
+    pixels (no top there)."""
+    from .camera import intr_z_over_r
+    depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
+    if depth.shape != mask.shape or depth.ndim != 3:
+        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
+    if not max_range_m > 0:
+        raise ValueError(f"max_range_m must be > 0, not {max_range_m}")
+    if depth.shape[1:] != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"frames {depth.shape[2]}x{depth.shape[1]} do not match the intrinsics' "
+                         f"{intrinsics.width}x{intrinsics.height}")
+    mask = mask & (depth > 0)
+    per_mm = 1.0 / (1000.0 * intr_z_over_r(intrinsics))   # z (mm) -> radial range (m)
+    out = np.zeros(len(depth), dtype=bool)
+    for k in range(len(depth)):
+        m = mask[k]
+        if m.sum() >= TOP_MIN_PIXELS:
+            out[k] = np.median(depth[k][m] * per_mm[m]) >= max_range_m - RANGE_MARGIN_M
+    return out
+
+
 @dataclass
 class FallAlarm:
     """Causal fall detector over a clip's frames.
@@ -730,7 +761,11 @@ class FallAlarm:
     * A top drop at a frame the key points do not see well starts a drop too, unless the mask
       touches the left, right or top edge: a falling person often reaches the image edge or
       loses most part labels before the key points show the drop, while a person walking out
-      of the view leaves a low sliver of mask at the edge.
+      of the view leaves a low sliver of mask at the edge. Given ``top_range``
+      (:func:`mask_at_range`), a top drop at a frame where the mask is at the camera's range
+      limit does not start a drop either: a person walking away past the range loses the
+      pixels beyond it, the head's first (they are the farthest along their rays), so the
+      mask's top sinks as the person fades out, and they are not seen again.
 
     It also uses the top twice more, for a detected mask (the chip's), which can lose the
     person or jump to something else:
@@ -755,13 +790,15 @@ class FallAlarm:
     top_drop_m: float = 0.4
     high_m: float = 1.0
 
-    def run(self, world, conf, fps, cut=None, top=None, top_edge=None):
+    def run(self, world, conf, fps, cut=None, top=None, top_edge=None, top_range=None):
         """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
         is cut by the left, right or top edge of the image (:func:`cut_by_edge`); they do
         not count as seeing the person well (walking out of view looks like a drop). ``top``
         (T,) and ``top_edge`` (T,) bool, given together: the mask top's height
         (:func:`mask_top`; NaN = none) and whether the mask touches the edge
-        (:func:`mask_at_edge`); without them the key points alone decide."""
+        (:func:`mask_at_edge`); without them the key points alone decide. ``top_range`` (T,)
+        bool, with them: whether the mask is at the camera's range limit
+        (:func:`mask_at_range`); None = never."""
         h = upper_height(world, conf)
         seen = (np.asarray(conf) >= MIN_CONF).sum(axis=1) >= SEEN_PARTS
         if cut is not None:
@@ -775,6 +812,13 @@ class FallAlarm:
                 raise ValueError(f"top {top.shape} and top_edge {top_edge.shape}: the clip has "
                                  f"{len(h)} frames")
             has_top = np.isfinite(top)
+            if top_range is not None:
+                top_range = np.asarray(top_range, dtype=bool)
+                if top_range.shape != h.shape:
+                    raise ValueError(f"top_range {top_range.shape}: the clip has {len(h)} frames")
+                top_edge = top_edge | top_range
+        elif top_range is not None:
+            raise ValueError("top_range needs the mask top: give top and top_edge too")
         win = max(1, int(round(self.window_s * fps)))
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))

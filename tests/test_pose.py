@@ -22,6 +22,7 @@ from sim.posture import (
     PostureModelError,
     cut_by_edge,
     mask_at_edge,
+    mask_at_range,
     mask_top,
     postures,
     train_posture,
@@ -238,6 +239,61 @@ def test_fall_alarm_sees_a_fall_in_the_mask_top_when_the_key_points_lose_the_per
     # a top that does not drop far enough is no fall
     shallow = np.maximum(top, top[30] - 0.3)
     assert FallAlarm().run(w, c, 30.0, top=shallow, top_edge=_edge(top)) == []
+
+
+def test_fall_alarm_ignores_a_top_sinking_at_the_range_limit():
+    """A person walking away past the camera's 5 m range fades out head first: the mask's top
+    sinks and then there is no mask, the key points not seeing them well (a fresh render's
+    false alarm, docs/keypoints.md 4). At the range limit that is no fall; the same top away
+    from it is one."""
+    upper = np.full(120, 1.3)
+    w, c = _track(upper)
+    k_lost = 30
+    c[k_lost:] = 0
+    top = np.full(120, 1.6)
+    top[k_lost:k_lost + 5] = np.linspace(1.6, 0.3, 5)
+    top[k_lost + 5:] = np.nan
+    assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
+    at_range = np.zeros(120, dtype=bool)
+    at_range[k_lost - 10:k_lost + 5] = True
+    assert FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=at_range) == []
+    # only where the mask is at the range limit: the same flags before the top sinks
+    early = np.zeros(120, dtype=bool)
+    early[:k_lost] = True
+    assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=early)) == 1
+    with pytest.raises(ValueError, match="frames"):
+        FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=at_range[:-1])
+    with pytest.raises(ValueError, match="mask top"):
+        FallAlarm().run(w, c, 30.0, top_range=at_range)
+
+
+def test_mask_at_range_is_the_median_radial_range_near_the_limit():
+    # a wall at z = 4.6 m: at the image centre the radial range is 4.6 m, at the corners more
+    depth = np.full((4, INTR.height, INTR.width), 4600, dtype=np.uint16)
+    mask = np.zeros(depth.shape, dtype=bool)
+    cy, cx = int(INTR.cy), int(INTR.cx)
+    mask[0, cy - 5:cy + 5, cx - 5:cx + 5] = True    # 100 pixels at about 4.6 m
+    mask[1, cy - 5:cy + 5, cx - 5:cx + 5] = True
+    depth[1] = 4400                                 # 4.4 m: 0.6 m short of the 5 m limit
+    mask[2, cy, cx - 5:cx + 5] = True               # 10 pixels: too few for a top
+    mask[3, cy - 5:cy + 5, cx - 5:cx + 5] = True
+    depth[3, cy - 5:cy + 5, cx - 5:cx + 1] = 0      # 60 invalid pixels do not count: the
+    #                                                 median of the 40 valid is 4.6 m
+    assert mask_at_range(depth, mask, INTR, 5.0).tolist() == [True, False, False, True]
+    assert mask_at_range(depth, mask, INTR, 4.8).tolist() == [True, True, False, True]
+    # off the centre the ray is longer than z: a wall at z = 4.45 m seen 60 px off-centre
+    off = np.full((1, INTR.height, INTR.width), 4450, dtype=np.uint16)
+    side = np.zeros(off.shape, dtype=bool)
+    side[0, cy - 5:cy + 5, cx + 55:cx + 65] = True
+    r = 4.45 * np.sqrt(1 + (60 / INTR.fx) ** 2)
+    assert r > 4.5 and mask_at_range(off, side, INTR, 5.0).tolist() == [True]
+    side[0] = False
+    side[0, cy - 5:cy + 5, cx - 5:cx + 5] = True
+    assert mask_at_range(off, side, INTR, 5.0).tolist() == [False]
+    with pytest.raises(ValueError, match="same"):
+        mask_at_range(depth, mask[:, 1:], INTR, 5.0)
+    with pytest.raises(ValueError, match="max_range_m"):
+        mask_at_range(depth, mask, INTR, 0.0)
 
 
 def test_mask_at_edge():
@@ -835,3 +891,49 @@ def test_fall_recall_lists_the_clips_that_start_mid_fall():
     assert f["false_alarm_clips"] == ["calm"] and f["recall"] == 0.6
     assert f["starts_mid_fall"] == ["mid_caught", "mid_missed"]
     assert f["recall_onset_seen"] == 0.6667                      # late, later; not early
+
+
+def test_clip_pose_flags_the_range_limit_from_the_clips_sensor(tmp_path):
+    """``clip_pose`` gives the fall alarm the mask's range-limit flags with the clip's own
+    sensor range, and ``posture_eval`` hands them to the alarm."""
+    import argparse
+
+    from sim.cli import _parts_model
+    from sim.evaluate import clip_paths
+    from sim.pose_eval import ClipTruth, clip_pose, max_range_of, posture_eval
+    from sim.render_cmd import render
+    data = tmp_path / "clips"
+    render(argparse.Namespace(out=str(data), preset="demo", clips=1, frames=4, mocap=None,
+                              seed=0, lead_in=0))
+    (path, clip), = clip_paths(data, None)
+    assert max_range_of(clip) == 5.0
+    model = _parts_model(None)
+    pose = clip_pose(clip, model)
+    seen = np.isfinite(pose.top)
+    assert seen.any()
+    person = clip.person & (clip.depth > 0)
+    assert pose.top_range.tolist() == mask_at_range(clip.depth, person, clip.intrinsics,
+                                                    5.0).tolist()
+    assert not pose.top_range.any()                 # the demo's person is well inside 5 m
+    # a sensor whose range ends just behind the person: every frame with a top is at it
+    near = float(np.nanmax([np.median(clip.depth[k][person[k]]) for k in range(clip.frames)
+                            if person[k].sum()])) / 1000.0
+    clip.meta["sensor"] = dict(clip.meta["sensor"], max_range_m=near + 0.1)
+    short = clip_pose(clip, model)
+    assert short.top_range.tolist() == seen.tolist()
+
+    class Recorder:
+        def run(self, *a, **kw):
+            self.kw = kw
+            return []
+    rec = Recorder()
+    posture_eval([(ClipTruth.of(clip), short)], PostureModel.load(), alarm=rec)
+    assert rec.kw["top_range"] is short.top_range
+    clip.meta["sensor"] = dict(clip.meta["sensor"], max_range_m="far")
+    with pytest.raises(ValueError, match="max_range_m"):
+        max_range_of(clip)
+    clip.meta["sensor"] = dict(clip.meta["sensor"], max_range_m=-1)
+    with pytest.raises(ValueError, match="max_range_m"):
+        max_range_of(clip)
+    del clip.meta["sensor"]
+    assert max_range_of(clip) == 5.0
