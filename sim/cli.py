@@ -194,7 +194,7 @@ def _sim_pose(rep, clip, params, frames):
     from .camera import Intrinsics, SensorModel
     from .joints import JointModel, JointModelError
     from .pose_eval import camera_of, max_range_of, stream_pose, sums_of_summary
-    from .posture import PostureModel, PostureModelError, mask_at_edge, mask_at_range, mask_top
+    from .posture import PostureModel, PostureModelError, mask_at_edge, mask_range, mask_top
     try:
         pm = PostureModel.load()
         jm = JointModel.load()
@@ -212,7 +212,7 @@ def _sim_pose(rep, clip, params, frames):
     person = np.stack([f.hw["person"].astype(bool) for f in rep.frames])
     pose = stream_pose(sums, intr, cam, fps, params, pm, top=mask_top(depth, person, intr, cam),
                        top_edge=mask_at_edge(person, depth), jmodel=jm,
-                       top_range=mask_at_range(depth, person, intr, max_range))
+                       top_range=mask_range(depth, person, intr), max_range_m=max_range)
     show = ("head", "torso", "l_hand", "r_hand")
     print("")
     print("joints (camera x, y, z in m: the joint model on the hardware's key-point sums), "

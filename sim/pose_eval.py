@@ -42,9 +42,9 @@ class ClipPose:
     """Per frame of one clip: key points ``kp`` (T, 15, 3) camera metres (NaN = none), their
     confidence ``conf`` (T, 15) (weight sums), the same in world coordinates ``world`` (Z up,
     floor at 0), the ROI pixel count ``roi_pixels`` (T,), and the height of the ROI's top
-    ``top`` (T,), whether the ROI touches the image edge ``top_edge`` (T,) and whether it is
-    at the camera's range limit ``top_range`` (T,) (``sim.posture.mask_top``,
-    ``mask_at_edge``, ``mask_at_range``: the fall alarm's second view of a drop), the
+    ``top`` (T,), whether the ROI touches the image edge ``top_edge`` (T,) and its median
+    range ``top_range`` (T,) (``sim.posture.mask_top``, ``mask_at_edge``, ``mask_range``:
+    the fall alarm's second view of a drop) with the camera's range limit ``max_range_m``, the
     clip's ``camera`` mounting, and ``joints`` (T, 15, 3) camera metres, the joint model's
     joints (:func:`with_joints`; None until then)."""
 
@@ -59,6 +59,7 @@ class ClipPose:
     top_edge: np.ndarray | None = None
     camera: object | None = None
     top_range: np.ndarray | None = None
+    max_range_m: float | None = None
     joints: np.ndarray | None = None
 
 
@@ -108,7 +109,7 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
               parts=None):
     """Key points of every frame of ``clip`` (the lead-in too: the fall alarm needs it).
     ``parts`` (T, H, W) replaces the tree's labels (weight 255 each), e.g. the ground truth."""
-    from .posture import mask_at_edge, mask_at_range, mask_top
+    from .posture import mask_at_edge, mask_range, mask_top
     intr = clip.intrinsics
     tab = model.tables(intr.fx, intr.fy, params) if parts is None else None
     masks = _masks(clip, roi, params, dp) if parts is None else None
@@ -137,8 +138,8 @@ def clip_pose(clip, model: Model, roi="truth", params=DEFAULT, dp=None, offsets=
                     top=None if masks is None else mask_top(clip.depth, masks, intr, cam),
                     top_edge=None if masks is None else mask_at_edge(masks, clip.depth),
                     camera=cam,
-                    top_range=None if masks is None else mask_at_range(
-                        clip.depth, masks, intr, max_range_of(clip)))
+                    top_range=None if masks is None else mask_range(clip.depth, masks, intr),
+                    max_range_m=None if masks is None else max_range_of(clip))
 
 
 def visible(clip, k):
@@ -357,7 +358,8 @@ def posture_eval(items, pmodel, alarm=None, jmodel=None):
     for clip, pose in items:
         fired = alarm.run(pose.world, pose.conf, pose.fps,
                           cut_by_edge(pose.kp, pose.conf, clip.intrinsics), top=pose.top,
-                          top_edge=pose.top_edge, top_range=pose.top_range)
+                          top_edge=pose.top_edge, top_range=pose.top_range,
+                          max_range_m=pose.max_range_m)
         name = pose.name
         if fall_events(clip.posture):
             falls += 1
@@ -402,13 +404,14 @@ def sums_of_summary(hw):
 
 
 def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alarm=None,
-                top=None, top_edge=None, jmodel=None, top_range=None):
+                top=None, top_edge=None, jmodel=None, top_range=None, max_range_m=None):
     """Key points, posture and fall alarm of consecutive frames from their key-point sums
     (what the host does with the hardware's summaries; ``top``, ``top_edge``, ``top_range``:
-    the person mask's top, its edge and range-limit flags, ``sim.posture.mask_top``,
-    ``mask_at_edge`` and ``mask_at_range`` of the hardware's person bits). Returns a dict of
-    per-frame lists: ``kp`` (camera m), ``world``, ``present``, ``posture``, ``alarms``
-    (frame positions where the fall alarm fired), and the joint model's (``jmodel``, default
+    the person mask's top, its edge flags and its median range, ``sim.posture.mask_top``,
+    ``mask_at_edge`` and ``mask_range`` of the hardware's person bits, with the camera's
+    range limit ``max_range_m``). Returns a dict of per-frame lists: ``kp`` (camera m),
+    ``world``, ``present``, ``posture``, ``alarms`` (frame positions where the fall alarm
+    fired), and the joint model's (``jmodel``, default
     the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels); a posture
     model that reads the joints (the shipped one since session 27) reads these, and one that
     reads the mask's top (the shipped one since session 29) needs ``top`` and ``top_edge``."""
@@ -424,7 +427,7 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     posture = postures(pm, world, conf, fps, joints_world, top, top_edge)
     alarm = FallAlarm() if alarm is None else alarm
     fired = alarm.run(world, conf, fps, cut_by_edge(kp, conf, i), top=top, top_edge=top_edge,
-                      top_range=top_range)
+                      top_range=top_range, max_range_m=max_range_m)
     joints = camera.world_to_camera(joints_world.reshape(-1, 3)).reshape(joints_world.shape)
     return {"kp": kp, "world": world, "present": np.isfinite(kp[..., 0]),
             "posture": [str(p) for p in posture], "alarms": fired, "joints": joints,

@@ -705,34 +705,26 @@ def mask_at_edge(mask, depth=None):
         axis=(1, 2))
 
 
-#: A mask whose valid pixels' median radial range is this close (m) to the camera's range
-#: limit is at the range limit (:func:`mask_at_range`).
-RANGE_MARGIN_M = 0.5
-
-
-def mask_at_range(depth, mask, intrinsics, max_range_m):
-    """(T,) bool: the median radial range of the person mask's valid pixels (``mask``
-    (T, H, W) bool, ``depth`` (T, H, W) mm) is within ``RANGE_MARGIN_M`` of the camera's
-    ``max_range_m`` (the SR4000's 5 m), so part of the person may lie beyond it, reported
-    invalid: the top may be where the range ends, not where the person does
-    (:class:`FallAlarm`). False where the mask has fewer than ``TOP_MIN_PIXELS`` valid
-    pixels (no top there)."""
+def mask_range(depth, mask, intrinsics):
+    """(T,) the median radial range (m) of the person mask's valid pixels (``mask`` (T, H, W)
+    bool, ``depth`` (T, H, W) z in mm): how far the person is along the camera's rays. NaN
+    where the mask has fewer than ``TOP_MIN_PIXELS`` valid pixels (no top there either). The
+    fall alarm reads it twice (:class:`FallAlarm`): near the camera's range limit, and as a
+    jump from one frame to the next."""
     from .camera import intr_z_over_r
     depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
     if depth.shape != mask.shape or depth.ndim != 3:
         raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
-    if not max_range_m > 0:
-        raise ValueError(f"max_range_m must be > 0, not {max_range_m}")
     if depth.shape[1:] != (intrinsics.height, intrinsics.width):
         raise ValueError(f"frames {depth.shape[2]}x{depth.shape[1]} do not match the intrinsics' "
                          f"{intrinsics.width}x{intrinsics.height}")
     mask = mask & (depth > 0)
     per_mm = 1.0 / (1000.0 * intr_z_over_r(intrinsics))   # z (mm) -> radial range (m)
-    out = np.zeros(len(depth), dtype=bool)
+    out = np.full(len(depth), np.nan)
     for k in range(len(depth)):
         m = mask[k]
         if m.sum() >= TOP_MIN_PIXELS:
-            out[k] = np.median(depth[k][m] * per_mm[m]) >= max_range_m - RANGE_MARGIN_M
+            out[k] = np.median(depth[k][m] * per_mm[m])
     return out
 
 
@@ -761,11 +753,7 @@ class FallAlarm:
     * A top drop at a frame the key points do not see well starts a drop too, unless the mask
       touches the left, right or top edge: a falling person often reaches the image edge or
       loses most part labels before the key points show the drop, while a person walking out
-      of the view leaves a low sliver of mask at the edge. Given ``top_range``
-      (:func:`mask_at_range`), a top drop at a frame where the mask is at the camera's range
-      limit does not start a drop either: a person walking away past the range loses the
-      pixels beyond it, the head's first (they are the farthest along their rays), so the
-      mask's top sinks as the person fades out, and they are not seen again.
+      of the view leaves a low sliver of mask at the edge.
 
     It also uses the top twice more, for a detected mask (the chip's), which can lose the
     person or jump to something else:
@@ -779,6 +767,18 @@ class FallAlarm:
     * A frame the key points do not see well, whose mask top is above ``high_m``, counts as
       the person seen high: a person whose mask reaches that high is not lying on the floor.
 
+    Given the mask's median range too (:func:`mask_range`) and the camera's range limit
+    ``max_range_m``, the alarm reads the range twice more:
+
+    * A top drop at a frame whose mask is within ``range_margin_m`` of the range limit does
+      not start a drop (as at the image edge): a person walking away past the range loses
+      the pixels beyond it, the head's first (they are the farthest along their rays), so the
+      mask's top sinks as the person fades out, and they are not seen again.
+    * A frame whose mask's range moved more than ``jump_m`` from the previous frame's counts
+      as a frame without a mask top: no body moves that far in a frame, so the detected mask
+      has handed over from the person to something else (or holds a mix of both), with no
+      frame without a mask between.
+
     The figures were set on the training split and development renders (docs/keypoints.md 4).
     """
 
@@ -789,16 +789,19 @@ class FallAlarm:
     low_s: float = 0.5
     top_drop_m: float = 0.4
     high_m: float = 1.0
+    range_margin_m: float = 0.5
+    jump_m: float = 1.5
 
-    def run(self, world, conf, fps, cut=None, top=None, top_edge=None, top_range=None):
+    def run(self, world, conf, fps, cut=None, top=None, top_edge=None, top_range=None,
+            max_range_m=None):
         """Frame indices at which the alarm fires. ``cut`` (T,) bool: frames where the person
         is cut by the left, right or top edge of the image (:func:`cut_by_edge`); they do
         not count as seeing the person well (walking out of view looks like a drop). ``top``
         (T,) and ``top_edge`` (T,) bool, given together: the mask top's height
         (:func:`mask_top`; NaN = none) and whether the mask touches the edge
-        (:func:`mask_at_edge`); without them the key points alone decide. ``top_range`` (T,)
-        bool, with them: whether the mask is at the camera's range limit
-        (:func:`mask_at_range`); None = never."""
+        (:func:`mask_at_edge`); without them the key points alone decide. ``top_range``
+        (T,) and ``max_range_m``, given together and with the top: the mask's median range
+        (m, :func:`mask_range`; NaN = none) and the camera's range limit (m)."""
         h = upper_height(world, conf)
         seen = (np.asarray(conf) >= MIN_CONF).sum(axis=1) >= SEEN_PARTS
         if cut is not None:
@@ -812,13 +815,23 @@ class FallAlarm:
                 raise ValueError(f"top {top.shape} and top_edge {top_edge.shape}: the clip has "
                                  f"{len(h)} frames")
             has_top = np.isfinite(top)
-            if top_range is not None:
-                top_range = np.asarray(top_range, dtype=bool)
-                if top_range.shape != h.shape:
-                    raise ValueError(f"top_range {top_range.shape}: the clip has {len(h)} frames")
-                top_edge = top_edge | top_range
-        elif top_range is not None:
-            raise ValueError("top_range needs the mask top: give top and top_edge too")
+        if (top_range is None) != (max_range_m is None):
+            raise ValueError("the mask's range needs the camera's: give top_range and "
+                             "max_range_m together")
+        if top_range is not None:
+            if top is None:
+                raise ValueError("top_range needs the mask top: give top and top_edge too")
+            rng = np.asarray(top_range, dtype=np.float64)
+            if rng.shape != h.shape:
+                raise ValueError(f"top_range {rng.shape}: the clip has {len(h)} frames")
+            if not max_range_m > 0:
+                raise ValueError(f"max_range_m must be > 0, not {max_range_m}")
+            known = np.isfinite(rng)
+            top_edge = top_edge | (known & (np.where(known, rng, 0.0)
+                                            >= max_range_m - self.range_margin_m))
+            step = np.abs(np.diff(np.where(known, rng, 0.0)))
+            jump = np.concatenate([[False], known[1:] & known[:-1] & (step > self.jump_m)])
+            has_top = has_top & ~jump
         win = max(1, int(round(self.window_s * fps)))
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))

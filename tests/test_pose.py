@@ -22,7 +22,7 @@ from sim.posture import (
     PostureModelError,
     cut_by_edge,
     mask_at_edge,
-    mask_at_range,
+    mask_range,
     mask_top,
     postures,
     train_posture,
@@ -253,47 +253,74 @@ def test_fall_alarm_ignores_a_top_sinking_at_the_range_limit():
     top = np.full(120, 1.6)
     top[k_lost:k_lost + 5] = np.linspace(1.6, 0.3, 5)
     top[k_lost + 5:] = np.nan
+    near = np.where(np.isfinite(top), 3.0, np.nan)
+    far = np.where(np.isfinite(top), 4.6, np.nan)   # median range 0.4 m short of 5 m
+    def run(rng, **kw):
+        return FallAlarm(**kw).run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=rng,
+                                   max_range_m=5.0)
     assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
-    at_range = np.zeros(120, dtype=bool)
-    at_range[k_lost - 10:k_lost + 5] = True
-    assert FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=at_range) == []
-    # only where the mask is at the range limit: the same flags before the top sinks
-    early = np.zeros(120, dtype=bool)
-    early[:k_lost] = True
-    assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=early)) == 1
+    assert len(run(near)) == 1
+    assert run(far) == []
+    assert len(run(far, range_margin_m=0.3)) == 1
+    # only where the mask is at the range limit: far before the top sinks, near while it does
+    early = far.copy()
+    early[k_lost - 1:] = np.where(np.isfinite(top[k_lost - 1:]), 4.2, np.nan)
+    assert len(run(early)) == 1
     with pytest.raises(ValueError, match="frames"):
-        FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=at_range[:-1])
+        run(far[:-1])
+    with pytest.raises(ValueError, match="together"):
+        FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=far)
     with pytest.raises(ValueError, match="mask top"):
-        FallAlarm().run(w, c, 30.0, top_range=at_range)
-
-
-def test_mask_at_range_is_the_median_radial_range_near_the_limit():
-    # a wall at z = 4.6 m: at the image centre the radial range is 4.6 m, at the corners more
-    depth = np.full((4, INTR.height, INTR.width), 4600, dtype=np.uint16)
-    mask = np.zeros(depth.shape, dtype=bool)
-    cy, cx = int(INTR.cy), int(INTR.cx)
-    mask[0, cy - 5:cy + 5, cx - 5:cx + 5] = True    # 100 pixels at about 4.6 m
-    mask[1, cy - 5:cy + 5, cx - 5:cx + 5] = True
-    depth[1] = 4400                                 # 4.4 m: 0.6 m short of the 5 m limit
-    mask[2, cy, cx - 5:cx + 5] = True               # 10 pixels: too few for a top
-    mask[3, cy - 5:cy + 5, cx - 5:cx + 5] = True
-    depth[3, cy - 5:cy + 5, cx - 5:cx + 1] = 0      # 60 invalid pixels do not count: the
-    #                                                 median of the 40 valid is 4.6 m
-    assert mask_at_range(depth, mask, INTR, 5.0).tolist() == [True, False, False, True]
-    assert mask_at_range(depth, mask, INTR, 4.8).tolist() == [True, True, False, True]
-    # off the centre the ray is longer than z: a wall at z = 4.45 m seen 60 px off-centre
-    off = np.full((1, INTR.height, INTR.width), 4450, dtype=np.uint16)
-    side = np.zeros(off.shape, dtype=bool)
-    side[0, cy - 5:cy + 5, cx + 55:cx + 65] = True
-    r = 4.45 * np.sqrt(1 + (60 / INTR.fx) ** 2)
-    assert r > 4.5 and mask_at_range(off, side, INTR, 5.0).tolist() == [True]
-    side[0] = False
-    side[0, cy - 5:cy + 5, cx - 5:cx + 5] = True
-    assert mask_at_range(off, side, INTR, 5.0).tolist() == [False]
-    with pytest.raises(ValueError, match="same"):
-        mask_at_range(depth, mask[:, 1:], INTR, 5.0)
+        FallAlarm().run(w, c, 30.0, top_range=far, max_range_m=5.0)
     with pytest.raises(ValueError, match="max_range_m"):
-        mask_at_range(depth, mask, INTR, 0.0)
+        FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=far,
+                        max_range_m=0.0)
+
+
+def test_fall_alarm_does_not_join_two_masks_across_a_jump_in_range():
+    """The detected mask hands over from a person near the camera to an object 2.6 m behind
+    them with no frame between, and the key points on the object are low (a development
+    clip's false alarm with the detected mask, docs/keypoints.md 4): no drop across the jump.
+    The same heights at one range are a fall."""
+    upper = np.concatenate([np.full(30, 1.2), np.full(60, 0.3)])
+    w, c = _track(upper)
+    top = upper + 0.2
+    same = np.full(len(upper), 1.0)
+    jumped = same.copy()
+    jumped[30:] = 3.6
+    def run(rng, **kw):
+        return FallAlarm(**kw).run(w, c, 30.0, top=top, top_edge=_edge(top), top_range=rng,
+                                   max_range_m=5.0)
+    assert len(run(same)) == 1
+    assert run(jumped) == []
+    assert len(run(jumped, jump_m=3.0)) == 1
+    # a range unknown at the frame before the jump is no jump to measure
+    gap = jumped.copy()
+    gap[29] = np.nan
+    assert len(run(gap)) == 1
+
+
+def test_mask_range_is_the_median_radial_range():
+    # a wall at z = 4.6 m: at the image centre the radial range is 4.6 m, off it more
+    depth = np.full((3, INTR.height, INTR.width), 4600, dtype=np.uint16)
+    mask = np.zeros(depth.shape, dtype=bool)
+    cy, cx = int(round(INTR.cy)), int(round(INTR.cx))
+    mask[0, cy - 5:cy + 5, cx - 5:cx + 5] = True    # 100 pixels near the centre
+    mask[1, cy, cx - 5:cx + 5] = True               # 10 pixels: too few
+    mask[2, cy - 5:cy + 5, cx - 5:cx + 5] = True
+    depth[2, cy - 5:cy + 5, cx - 5:cx + 1] = 0      # 60 invalid pixels do not count
+    r = mask_range(depth, mask, INTR)
+    assert np.isnan(r[1])
+    assert 4.6 <= r[0] < 4.601 and 4.6 <= r[2] < 4.601
+    # 60 px off the centre the ray is longer than z
+    side = np.zeros(depth.shape, dtype=bool)
+    side[:, cy - 5:cy + 5, cx + 55:cx + 65] = True
+    expect = 4.6 * np.sqrt(1 + (60 / INTR.fx) ** 2)
+    assert abs(mask_range(depth, side, INTR)[0] - expect) < 0.01
+    with pytest.raises(ValueError, match="same"):
+        mask_range(depth, mask[:, 1:], INTR)
+    with pytest.raises(ValueError, match="intrinsics"):
+        mask_range(depth[:, 1:], mask[:, 1:], INTR)
 
 
 def test_mask_at_edge():
@@ -893,9 +920,9 @@ def test_fall_recall_lists_the_clips_that_start_mid_fall():
     assert f["recall_onset_seen"] == 0.6667                      # late, later; not early
 
 
-def test_clip_pose_flags_the_range_limit_from_the_clips_sensor(tmp_path):
-    """``clip_pose`` gives the fall alarm the mask's range-limit flags with the clip's own
-    sensor range, and ``posture_eval`` hands them to the alarm."""
+def test_clip_pose_gives_the_alarm_the_mask_range_and_the_clips_sensor_range(tmp_path):
+    """``clip_pose`` gives the fall alarm the mask's median range and the clip's own sensor
+    range, and ``posture_eval`` hands them to the alarm."""
     import argparse
 
     from sim.cli import _parts_model
@@ -911,16 +938,13 @@ def test_clip_pose_flags_the_range_limit_from_the_clips_sensor(tmp_path):
     pose = clip_pose(clip, model)
     seen = np.isfinite(pose.top)
     assert seen.any()
-    person = clip.person & (clip.depth > 0)
-    assert pose.top_range.tolist() == mask_at_range(clip.depth, person, clip.intrinsics,
-                                                    5.0).tolist()
-    assert not pose.top_range.any()                 # the demo's person is well inside 5 m
-    # a sensor whose range ends just behind the person: every frame with a top is at it
-    near = float(np.nanmax([np.median(clip.depth[k][person[k]]) for k in range(clip.frames)
-                            if person[k].sum()])) / 1000.0
-    clip.meta["sensor"] = dict(clip.meta["sensor"], max_range_m=near + 0.1)
+    assert np.array_equal(pose.top_range, mask_range(clip.depth, clip.person,
+                                                     clip.intrinsics), equal_nan=True)
+    assert np.isfinite(pose.top_range).tolist() == seen.tolist()
+    assert pose.max_range_m == 5.0
+    clip.meta["sensor"] = dict(clip.meta["sensor"], max_range_m=4.0)
     short = clip_pose(clip, model)
-    assert short.top_range.tolist() == seen.tolist()
+    assert short.max_range_m == 4.0
 
     class Recorder:
         def run(self, *a, **kw):
@@ -928,7 +952,7 @@ def test_clip_pose_flags_the_range_limit_from_the_clips_sensor(tmp_path):
             return []
     rec = Recorder()
     posture_eval([(ClipTruth.of(clip), short)], PostureModel.load(), alarm=rec)
-    assert rec.kw["top_range"] is short.top_range
+    assert rec.kw["top_range"] is short.top_range and rec.kw["max_range_m"] == 4.0
     clip.meta["sensor"] = dict(clip.meta["sensor"], max_range_m="far")
     with pytest.raises(ValueError, match="max_range_m"):
         max_range_of(clip)
