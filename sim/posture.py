@@ -2,15 +2,19 @@
 docs/keypoints.md 3-4).
 
 * Input: a clip's key points in world coordinates (``sim.pose_eval.ClipPose.world``: Z up, floor
-  at 0, from the clip's camera mounting) and their confidences (weight sums). Everything here is
-  causal: frame ``k`` uses frames ``<= k`` only, as a live system would.
+  at 0, from the clip's camera mounting) and their confidences (weight sums), the joint
+  model's joints, and the person mask's top (:func:`mask_top`, :func:`mask_at_edge`) and
+  median range (:func:`mask_range`).
 * Posture: :func:`features` (heights of the head, neck, torso, hips, knees and hands; hands
   above the shoulders; trunk tilt; vertical and horizontal extent; horizontal and vertical
-  speed) -> a random forest learned on the training split's frames (:func:`train_posture`),
-  shipped as ``golden/models/posture.npz`` (:class:`PostureModel`).
-* Fall alarm (:class:`FallAlarm`): a fast drop of the upper body of a well-seen person, then,
-  0.8 s after the drop began, half a second in which the person is only seen lying low, or
-  not seen.
+  speed), the same of the joints and of the mask's top (:func:`posture_inputs`) -> a random
+  forest or boosted trees learned on the training split's frames (:func:`train_posture`),
+  shipped as ``golden/models/posture.npz`` (:class:`PostureModel`). A model with a
+  look-ahead (``delay``) also reads frame ``k + delay``'s features, so a live stream knows
+  frame ``k``'s posture that many frames late; without one it is causal.
+* Fall alarm (:class:`FallAlarm`, causal: frame ``k`` uses frames ``<= k`` only): a fast drop
+  of the upper body of a well-seen person, confirmed by the mask's top, then, 0.8 s after
+  the drop began, half a second in which the person is only seen lying low, or not seen.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ __all__ = ["POSTURES", "FEATURES", "BASE_FEATURES", "CHANGE_FRAMES", "features",
            "POSTURE_MIN_LEAF", "FallAlarm", "fall_events", "SEEN_PARTS", "cut_by_edge",
            "EDGE_PX", "upper_height", "UPPER_BODY", "postures", "NO_PERSON",
            "AHEAD", "ahead", "MAX_DELAY", "POSTURE_DELAY",
-           "MASK_BASE", "MASK_FEATURES", "mask_features"]
+           "MASK_BASE", "MASK_FEATURES", "mask_features", "mask_top", "mask_at_edge",
+           "mask_range"]
 
 #: The classes the camera issue labels (``sim.motion.POSTURES``).
 POSTURES = ("standing", "walking", "sitting", "bending", "lying", "arms_raised", "falling")
