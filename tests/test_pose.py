@@ -135,6 +135,15 @@ def test_fall_alarm_fires_for_a_fast_drop_to_the_floor():
     assert len(fired) == 1 and 30 + 15 <= fired[0] <= 30 + 15 + 31
 
 
+def test_fall_alarm_fires_for_a_fall_that_ends_with_the_upper_body_half_a_metre_up():
+    """A person lying on their side keeps the upper body's key points (on the body's surface)
+    about half a metre up (a detected development clip's missed fall, docs/keypoints.md 4):
+    that is lying low. Sitting down fast stays above it (test_fall_alarm_stays_quiet)."""
+    w, c = _track(_ramp(1.3, 0.52, 0.4))
+    assert len(FallAlarm().run(w, c, 30.0)) == 1
+    assert FallAlarm(lying_m=0.5).run(w, c, 30.0) == []
+
+
 def test_fall_alarm_fires_when_the_person_drops_out_of_sight():
     w, c = _track(_ramp(1.3, 0.6, 0.25, after=40))
     c[30 + 8:] = 0                                   # lying below the field of view
