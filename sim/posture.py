@@ -789,7 +789,7 @@ class FallAlarm:
 
     drop_m: float = 0.4
     window_s: float = 0.4
-    lying_m: float = 0.55
+    lying_m: float = 0.6
     hold_s: float = 0.8
     low_s: float = 0.5
     top_drop_m: float = 0.4

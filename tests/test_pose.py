@@ -136,10 +136,10 @@ def test_fall_alarm_fires_for_a_fast_drop_to_the_floor():
 
 
 def test_fall_alarm_fires_for_a_fall_that_ends_with_the_upper_body_half_a_metre_up():
-    """A person lying on their side keeps the upper body's key points (on the body's surface)
-    about half a metre up (a detected development clip's missed fall, docs/keypoints.md 4):
-    that is lying low. Sitting down fast stays above it (test_fall_alarm_stays_quiet)."""
-    w, c = _track(_ramp(1.3, 0.52, 0.4))
+    """A person lying on their side can keep the upper body's key points (on the body's
+    surface) 0.55 m up (a detected development clip's missed fall, docs/keypoints.md 4): that
+    is lying low. Sitting down fast stays above it (test_fall_alarm_stays_quiet)."""
+    w, c = _track(_ramp(1.3, 0.56, 0.4))
     assert len(FallAlarm().run(w, c, 30.0)) == 1
     assert FallAlarm(lying_m=0.5).run(w, c, 30.0) == []
 
@@ -383,12 +383,13 @@ def test_fall_alarm_keeps_a_drop_under_way_across_a_frame_without_a_mask_top():
     """The detected mask can flicker in the frames of a fast fall (a fresh render's clip with
     the detected mask, docs/keypoints.md 4): one frame without a top must not cancel the drop
     that started before it, though no drop can start across it."""
-    upper = _ramp(1.3, 0.2, 0.5)
+    upper = _ramp(1.3, 0.3, 0.5)
     w, c = _track(upper)
     top = upper + 0.2
     flicker = top.copy()
     flicker[30 + 8] = np.nan                        # after the drop's start, above lying_m after
     assert upper[30 + 9] > FallAlarm.lying_m
+    assert upper[30 + 9] - upper[-1] < FallAlarm.drop_m   # too little left for a new drop
     assert len(FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
     assert len(FallAlarm().run(w, c, 30.0, top=flicker, top_edge=_edge(top))) == 1
 
