@@ -411,10 +411,10 @@ def stream_pose(sums, intrinsics, camera, fps, params=DEFAULT, pmodel=None, alar
     ``mask_at_edge`` and ``mask_range`` of the hardware's person bits, with the camera's
     range limit ``max_range_m``). Returns a dict of per-frame lists: ``kp`` (camera m),
     ``world``, ``present``, ``posture``, ``alarms`` (frame positions where the fall alarm
-    fired), and the joint model's (``jmodel``, default
-    the shipped one) ``joints`` (camera m, NaN: none) and ``joints_uv`` (pixels); a posture
-    model that reads the joints (the shipped one since session 27) reads these, and one that
-    reads the mask's top (the shipped one since session 29) needs ``top`` and ``top_edge``."""
+    fired), and the joint model's (``jmodel``, default the shipped one) ``joints`` (camera
+    m, NaN: none) and ``joints_uv`` (pixels); a posture model that reads the joints (the
+    shipped one since session 27) reads these, and one that reads the mask's top (the
+    shipped one since session 29) needs ``top`` and ``top_edge``."""
     from .joints import JointModel
     from .posture import FallAlarm, PostureModel, cut_by_edge, postures
     i = intrinsics
