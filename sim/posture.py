@@ -771,6 +771,10 @@ class FallAlarm:
       of a fast fall).
     * A frame the key points do not see well, whose mask top is above ``high_m``, counts as
       the person seen high: a person whose mask reaches that high is not lying on the floor.
+    * A frame whose mask top is more than ``top_step_m`` below the previous frame's counts as
+      a frame without a mask top: no body's top falls 0.6 m in a frame (18 m/s at 30 frames
+      a second), so the mask has lost most of the person there (a still person the
+      detection lets go of, leaving a low piece).
 
     Given the mask's median range too (:func:`mask_range`) and the camera's range limit
     ``max_range_m``, the alarm reads the range twice more:
@@ -796,6 +800,7 @@ class FallAlarm:
     high_m: float = 1.0
     range_margin_m: float = 0.5
     jump_m: float = 1.5
+    top_step_m: float = 0.6
 
     def run(self, world, conf, fps, cut=None, top=None, top_edge=None, top_range=None,
             max_range_m=None):
@@ -820,6 +825,8 @@ class FallAlarm:
                 raise ValueError(f"top {top.shape} and top_edge {top_edge.shape}: the clip has "
                                  f"{len(h)} frames")
             has_top = np.isfinite(top)
+            sink = np.concatenate([[0.0], np.nan_to_num(top[:-1] - top[1:], nan=0.0)])
+            has_top &= ~(sink > self.top_step_m)     # the mask lost most of the person
         if (top_range is None) != (max_range_m is None):
             raise ValueError("the mask's range needs the camera's: give top_range and "
                              "max_range_m together")

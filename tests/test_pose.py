@@ -291,9 +291,11 @@ def test_fall_alarm_does_not_join_two_masks_across_a_jump_in_range():
     them with no frame between, and the key points on the object are low (a development
     clip's false alarm with the detected mask, docs/keypoints.md 4): no drop across the jump.
     The same heights at one range are a fall."""
-    upper = np.concatenate([np.full(30, 1.2), np.full(60, 0.3)])
+    # most of the drop comes at the jump (frame 30), the rest (0.3 m) after it
+    upper = np.concatenate([np.full(30, 1.2), [0.65], np.linspace(0.6, 0.3, 3), np.full(56, 0.3)])
     w, c = _track(upper)
     top = upper + 0.2
+    assert np.max(top[:-1] - top[1:]) < FallAlarm.top_step_m
     same = np.full(len(upper), 1.0)
     jumped = same.copy()
     jumped[30:] = 3.6
@@ -307,6 +309,24 @@ def test_fall_alarm_does_not_join_two_masks_across_a_jump_in_range():
     gap = jumped.copy()
     gap[29] = np.nan
     assert len(run(gap)) == 1
+
+
+def test_fall_alarm_does_not_take_a_mask_that_lets_go_of_a_still_person_for_a_fall():
+    """The detected mask of a person sitting still collapses in one frame to a low piece (top
+    1.30 -> 0.37 m), and the key points on it are low (a fresh render's false alarm with the
+    detected mask, docs/keypoints.md 4): no top falls 0.9 m in a frame, so it is no drop.
+    A fall's top sinks over several frames and still fires."""
+    upper = np.concatenate([np.full(40, 0.95), [0.6], np.full(60, 0.25)])
+    w, c = _track(upper)
+    top = np.concatenate([np.full(40, 1.30), np.full(61, 0.37)])
+    assert top[39] - top[40] > FallAlarm.top_step_m
+    assert FallAlarm().run(w, c, 30.0, top=top, top_edge=_edge(top)) == []
+    assert len(FallAlarm(top_step_m=np.inf).run(w, c, 30.0, top=top, top_edge=_edge(top))) == 1
+    fall = _ramp(1.3, 0.2, 0.4)
+    wf, cf = _track(fall)
+    ftop = fall + 0.2
+    assert np.max(ftop[:-1] - ftop[1:]) < FallAlarm.top_step_m
+    assert len(FallAlarm().run(wf, cf, 30.0, top=ftop, top_edge=_edge(ftop))) == 1
 
 
 def test_mask_range_is_the_median_radial_range():
@@ -373,6 +393,8 @@ def test_fall_alarm_does_not_join_two_masks_across_a_frame_without_one():
     w, c = _track(upper)
     c[30:34] = 0                                    # out of view
     top = upper + 0.15
+    top[30:34] = np.linspace(1.45, 0.45, 6)[1:5]     # seen sinking through the frames
+    assert np.max(top[:-1] - top[1:]) < FallAlarm.top_step_m
     gone = top.copy()
     gone[30:34] = np.nan
     assert FallAlarm().run(w, c, 30.0, top=gone, top_edge=_edge(top)) == []
