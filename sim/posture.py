@@ -676,16 +676,22 @@ TOP_PERCENTILE = 98
 TOP_MIN_PIXELS = 20
 
 
+def _valid_pixels(depth, mask):
+    """``depth`` (T, H, W) and the pixels of ``mask`` (T, H, W) with a valid depth: an
+    invalid pixel is no part of the person."""
+    depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
+    if depth.shape != mask.shape or depth.ndim != 3:
+        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
+    return depth, mask & (depth > 0)
+
+
 def mask_top(depth, mask, intrinsics, camera):
     """(T,) the world height (m) of the top of each frame's person mask: the
     ``TOP_PERCENTILE``-th percentile of the heights of its valid pixels (``mask`` (T, H, W)
     bool, e.g. the chip's person bits; ``depth`` (T, H, W) mm). NaN where the mask has fewer
     than ``TOP_MIN_PIXELS`` valid pixels. It needs no body-part label, so wrong labels do not
     move it (:class:`FallAlarm`)."""
-    depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
-    if depth.shape != mask.shape or depth.ndim != 3:
-        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
-    mask = mask & (depth > 0)
+    depth, mask = _valid_pixels(depth, mask)
     v, u = np.mgrid[0:depth.shape[1], 0:depth.shape[2]]
     out = np.full(len(depth), np.nan)
     for k in range(len(depth)):
@@ -717,13 +723,10 @@ def mask_range(depth, mask, intrinsics):
     fall alarm reads it twice (:class:`FallAlarm`): near the camera's range limit, and as a
     jump from one frame to the next."""
     from .camera import intr_z_over_r
-    depth, mask = np.asarray(depth), np.asarray(mask, dtype=bool)
-    if depth.shape != mask.shape or depth.ndim != 3:
-        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the same (T, H, W)")
+    depth, mask = _valid_pixels(depth, mask)
     if depth.shape[1:] != (intrinsics.height, intrinsics.width):
         raise ValueError(f"frames {depth.shape[2]}x{depth.shape[1]} do not match the intrinsics' "
                          f"{intrinsics.width}x{intrinsics.height}")
-    mask = mask & (depth > 0)
     per_mm = 1.0 / (1000.0 * intr_z_over_r(intrinsics))   # z (mm) -> radial range (m)
     out = np.full(len(depth), np.nan)
     for k in range(len(depth)):
@@ -825,8 +828,9 @@ class FallAlarm:
                 raise ValueError(f"top {top.shape} and top_edge {top_edge.shape}: the clip has "
                                  f"{len(h)} frames")
             has_top = np.isfinite(top)
-            sink = np.concatenate([[0.0], np.nan_to_num(top[:-1] - top[1:], nan=0.0)])
-            has_top &= ~(sink > self.top_step_m)     # the mask lost most of the person
+            # (a comparison with NaN, a frame without a top, is False)
+            sink = np.concatenate([[False], top[:-1] - top[1:] > self.top_step_m])
+            has_top &= ~sink                         # the mask lost most of the person
         if (top_range is None) != (max_range_m is None):
             raise ValueError("the mask's range needs the camera's: give top_range and "
                              "max_range_m together")
@@ -838,12 +842,10 @@ class FallAlarm:
                 raise ValueError(f"top_range {rng.shape}: the clip has {len(h)} frames")
             if not max_range_m > 0:
                 raise ValueError(f"max_range_m must be > 0, not {max_range_m}")
-            known = np.isfinite(rng)
-            top_edge = top_edge | (known & (np.where(known, rng, 0.0)
-                                            >= max_range_m - self.range_margin_m))
-            step = np.abs(np.diff(np.where(known, rng, 0.0)))
-            jump = np.concatenate([[False], known[1:] & known[:-1] & (step > self.jump_m)])
-            has_top = has_top & ~jump
+            # at the range limit, the top may be where the range ends, as at the image edge
+            top_edge = top_edge | (rng >= max_range_m - self.range_margin_m)
+            jump = np.concatenate([[False], np.abs(np.diff(rng)) > self.jump_m])
+            has_top &= ~jump
         win = max(1, int(round(self.window_s * fps)))
         hold = max(1, int(round(self.hold_s * fps)))
         low = max(1, int(round(self.low_s * fps)))
