@@ -283,7 +283,8 @@ def _read_npz(p):
         raise JointModelError(f"joint model {p}: cannot read "
                               f"({getattr(e, 'strerror', None) or e})") from None
     except (ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise JointModelError(f"joint model {p}: not an NPZ file ({e})") from None
+        from .dataset import npz_reason
+        raise JointModelError(f"joint model {p}: not an NPZ file ({npz_reason(e)})") from None
     try:
         meta = json.loads(bytes(arrays["meta"].astype(np.uint8)).decode())
     except (KeyError, UnicodeDecodeError, json.JSONDecodeError):

@@ -257,7 +257,7 @@ def test_bad_model_files_are_refused_with_a_reason(tmp_path):
     with pytest.raises(JointModelError, match="cannot read"):
         JointModel.load(tmp_path / "none.npz")
     (tmp_path / "text.npz").write_text("hello")
-    with pytest.raises(JointModelError, match="not an NPZ"):
+    with pytest.raises(JointModelError, match=r"not an NPZ file \(not a zip archive\)"):
         JointModel.load(tmp_path / "text.npz")
     (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04cut short")
     with pytest.raises(JointModelError, match="not an NPZ"):
