@@ -382,6 +382,8 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         "tmg_ripup": bool(tmg_ripup),
         "report_dir": best["report_dir"],
         "netlist_dir": str(d),
+        # the figures follow the tool versions (pip installs the latest): record them
+        "tools": _tool_versions(),
         "placements": [{k: r[k] for k in ("seed", "fmax_mhz", "nextpnr_seconds", "cached",
                                           "report_dir", "error") if k in r}
                        for r in placements],
