@@ -8,7 +8,7 @@ from pathlib import Path
 
 from golden.chip import ChipConfig
 
-from .synth import DEVICES, report_figures
+from .synth import DEVICES, report_figures, tool_versions
 from .toolchain import ToolError, tool_path, using_env
 
 __all__ = ["BOARDS", "build_bitstream"]
@@ -62,7 +62,7 @@ def build_bitstream(board="ulx3s-85f", out_dir="build/bitstream", config: ChipCo
            "brams_total": DEVICES[f"LFE5U-{BOARDS[board]}"][4],
            "bitstream": str(bit), "svf": str(out / f"{name}.svf"),
            "logs": [str(out / f"{name}.rpt"), str(out / f"{name}.tim")],
-           "seconds": round(time.time() - t, 1)}
+           "seconds": round(time.time() - t, 1), "tools": tool_versions()}
     res["timing_met"] = res["fmax_mhz"] is not None and res["fmax_mhz"] >= CLOCK_HZ / 1e6
     (out / "bitstream.json").write_text(json.dumps(res, indent=2) + "\n")
     return res

@@ -47,7 +47,7 @@ def _synth_figures(path):
         return None
     r = json.loads(p.read_text())
     keys = ("luts", "ffs", "brams", "dsps", "fmax_mhz", "luts_pct", "brams_pct", "device",
-            "seed")
+            "seed", "tools")
     out = {k: r.get(k) for k in keys} | {"source": str(p)}
     if len(r.get("placements", [])) > 1:      # pcnnpose synth --seeds: the spread
         out["fmax_mhz_seeds"] = {str(q["seed"]): q["fmax_mhz"] for q in r["placements"]}
