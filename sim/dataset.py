@@ -75,17 +75,13 @@ def save_clip(path, data: dict, meta: dict) -> Path:
     return path
 
 
-def npz_reason(e):
-    """Why ``np.load`` could not read a file, for an error message: numpy reads a file that is
-    neither a zip archive nor a ``.npy`` array as a pickle and, with pickles refused, says so,
-    which tells the user nothing about their file."""
-    return "not a zip archive" if "pickled" in str(e) else str(e)
-
-
 def _read_npz(path: Path, keys=None) -> tuple[set, dict, dict]:
     """``(field names, arrays, meta)`` of a clip ``.npz``: the arrays named in ``keys`` (None:
     all but the meta), every failure a :class:`ClipError`."""
     try:
+        # np.load reads anything else as a .npy array or (refused) a pickle
+        if not zipfile.is_zipfile(path):
+            raise ClipError(f"{path}: not a readable .npz clip (not a zip archive)")
         with np.load(path, allow_pickle=False) as z:
             names = set(z.files)
             missing = [k for k in REQUIRED if k not in names]
@@ -96,7 +92,7 @@ def _read_npz(path: Path, keys=None) -> tuple[set, dict, dict]:
     except ClipError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise ClipError(f"{path}: not a readable .npz clip ({npz_reason(e)})") from None
+        raise ClipError(f"{path}: not a readable .npz clip ({e})") from None
     try:
         meta = json.loads(str(raw))
     except json.JSONDecodeError as e:

@@ -275,16 +275,17 @@ def _read_npz(p):
     """``(arrays, meta)`` of a joint-model file; :class:`JointModelError` if it is not one."""
     try:
         with open(p, "rb") as fh:                 # closed whatever np.load makes of it
+            # np.load reads anything else as a .npy array or (refused) a pickle
+            if not zipfile.is_zipfile(fh):
+                raise ValueError("not a zip archive")
+            fh.seek(0)
             z = np.load(fh, allow_pickle=False)
-            if not hasattr(z, "files"):           # a single .npy array
-                raise ValueError("one array, not an archive")
             arrays = {k: z[k] for k in z.files}
     except OSError as e:
         raise JointModelError(f"joint model {p}: cannot read "
                               f"({getattr(e, 'strerror', None) or e})") from None
     except (ValueError, zipfile.BadZipFile, EOFError) as e:
-        from .dataset import npz_reason
-        raise JointModelError(f"joint model {p}: not an NPZ file ({npz_reason(e)})") from None
+        raise JointModelError(f"joint model {p}: not an NPZ file ({e})") from None
     try:
         meta = json.loads(bytes(arrays["meta"].astype(np.uint8)).decode())
     except (KeyError, UnicodeDecodeError, json.JSONDecodeError):

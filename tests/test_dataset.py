@@ -77,6 +77,8 @@ def test_png_folder_reader(tmp_path):
     (lambda p: p / "missing.npz", "no such"),
     (lambda p: (p / "junk.npz").write_bytes(b"not a zip") and p / "junk.npz",
      "not a readable .npz clip \\(not a zip archive\\)"),
+    (lambda p: (np.save(p / "one.npy", np.zeros(3)), p / "one.npy")[1],
+     "not a readable .npz clip \\(not a zip archive\\)"),
     (lambda p: (np.savez(p / "x.npz", foo=np.zeros(3)), p / "x.npz")[1], "missing depth"),
     (lambda p: (np.savez(p / "y.npz", depth=np.zeros((2, 4, 4)), meta=np.array("{}")),
                 p / "y.npz")[1], "uint16"),

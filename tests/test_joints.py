@@ -263,7 +263,7 @@ def test_bad_model_files_are_refused_with_a_reason(tmp_path):
     with pytest.raises(JointModelError, match="not an NPZ"):
         JointModel.load(tmp_path / "cut.npz")
     np.save(tmp_path / "one.npy", np.zeros(3))
-    with pytest.raises(JointModelError, match="not an NPZ"):
+    with pytest.raises(JointModelError, match=r"not an NPZ file \(not a zip archive\)"):
         JointModel.load(tmp_path / "one.npy")
     other = np.frombuffer(json.dumps({"format": "x"}).encode(), np.uint8)
     with pytest.raises(JointModelError, match="not a pcnnpose-joint-mlp"):
