@@ -332,7 +332,8 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         raise ValueError(f"timeout_s must be > 0, not {timeout_s!r}")
     size, package, luts_total, ffs_total, ebr_total, dsp_total = DEVICES[device]
     verilog = _verilog(top, params, dp, tables)
-    key = config_hash(top, device, verilog, tool_versions())
+    tools = tool_versions()
+    key = config_hash(top, device, verilog, tools)
     d = Path(out_dir) if out_dir is not None else BUILD / "synth" / f"{top}-{device}-{key}"
     with build_lock(d):       # another process making the same netlist: wait for it
         if not (d / f"{top}.v").exists() or (d / f"{top}.v").read_text() != verilog:
@@ -391,8 +392,7 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         "tmg_ripup": bool(tmg_ripup),
         "report_dir": best["report_dir"],
         "netlist_dir": str(d),
-        # the figures follow the tool versions (pip installs the latest): record them
-        "tools": tool_versions(),
+        "tools": tools,        # the figures follow them, and pip installs the latest
         "placements": [{k: r[k] for k in ("seed", "fmax_mhz", "nextpnr_seconds", "cached",
                                           "report_dir", "error") if k in r}
                        for r in placements],
