@@ -394,7 +394,7 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         "tmg_ripup": bool(tmg_ripup),
         "report_dir": best["report_dir"],
         "netlist_dir": str(d),
-        "tools": tools,        # the figures follow them, and pip installs the latest
+        "tools": tools,        # the figures follow them (pyproject.toml pins them)
         "placements": [{k: r[k] for k in ("seed", "fmax_mhz", "nextpnr_seconds", "cached",
                                           "report_dir", "error") if k in r}
                        for r in placements],
