@@ -349,13 +349,10 @@ class PcnnEngine(wiring.Component):
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
-        n = params.lanes
-        k = self.stages_before_last(params)
-        need = n * (k + 2)
-        if params.width % n or params.width < need:
+        problem = self.width_problem(params)
+        if problem is not None:
             self._MustUse__silence = True
-            raise ValueError(f"with {n} lane(s) the engine needs a frame width that is a multiple "
-                             f"of {n} and at least {need}, not {params.width}")
+            raise ValueError(problem)
         super().__init__({
             "i": In(stream.Signature(depth_in_layout)),
             "o": Out(stream.Signature(pcnn_out_layout(params))),
@@ -365,6 +362,18 @@ class PcnnEngine(wiring.Component):
     @staticmethod
     def compose_levels(params):
         return max(1, (params.lanes - 1).bit_length())
+
+    @classmethod
+    def width_problem(cls, params):
+        """Why the engine cannot be built for ``params``' frame width, or None: with N lanes
+        the width must be a multiple of N and hold the pipeline's groups between the window
+        and the last stage (``N * (stages_before_last + 2)`` pixels)."""
+        n = params.lanes
+        need = n * (cls.stages_before_last(params) + 2)
+        if params.width % n or params.width < need:
+            return (f"with {n} lane(s) the engine needs a frame width that is a multiple of {n} "
+                    f"and at least {need}, not {params.width}")
+        return None
 
     @classmethod
     def stages_before_last(cls, params):

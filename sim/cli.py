@@ -18,9 +18,17 @@ class UsageError(ValueError):
 
 
 def _params(args):
+    """The commands' parameters, checked against what the hardware can be built for before
+    anything is rendered or elaborated."""
     from golden.params import command_params
-    return command_params(getattr(args, "width", None), getattr(args, "height", None),
-                          getattr(args, "lanes", None))
+    from hw.pcnn import PcnnEngine
+    params = command_params(getattr(args, "width", None), getattr(args, "height", None),
+                            getattr(args, "lanes", None))
+    problem = PcnnEngine.width_problem(params)
+    if problem is not None:
+        raise UsageError(problem + (" (use --width, or fewer --lanes)" if params.lanes > 1
+                                    else " (use --width)"))
+    return params
 
 
 def _write_json(path, obj):

@@ -1,6 +1,10 @@
 """The command line: exit codes, one-line errors, the JSON fields of DESIGN.md 7."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -469,6 +473,26 @@ def test_bad_usage_is_one_line_and_exit_2(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv", [
+    ["sim", "--width", "7", "--height", "5"],
+    ["verilog", "--top", "top", "--width", "42", "--height", "8", "--lanes", "4", "--out", "OUT"],
+    ["soak", "--width", "20", "--height", "8", "--lanes", "4", "--frames", "3"],
+])
+def test_a_width_the_engine_cannot_take_is_refused_before_any_build(argv, tmp_path):
+    """A width the PCNN engine's lanes cannot take: one line on stderr, exit 2, and nothing
+    rendered, elaborated or built first (no output, no Amaranth warnings in a fresh
+    interpreter run with warnings as errors)."""
+    env = dict(os.environ, PYTHONWARNINGS="error")
+    out = tmp_path / "out"
+    argv = [str(out) if a == "OUT" else a for a in argv]
+    r = subprocess.run([sys.executable, "-m", "sim.cli", *argv], capture_output=True,
+                       text=True, env=env, cwd=Path(__file__).parent.parent, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stdout == ""
+    assert len(r.stderr.strip().splitlines()) == 1 and "the engine needs a frame width" in r.stderr
+    assert not out.exists()
 
 
 def test_clip_of_the_wrong_size(tmp_path, capsys):
