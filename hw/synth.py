@@ -354,7 +354,10 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         except ToolError as e:
             if len(seeds) == 1:
                 raise
-            reason = str(e).splitlines()[0]
+            lines = str(e).splitlines()
+            # the first line names the seed and the log; the tool's own ERROR line says why
+            errors = [ln for ln in lines[1:] if ln.startswith("ERROR:")]
+            reason = lines[0].rstrip(":") + (f": {errors[0]}" if errors else "")
             if log:
                 log(f"nextpnr-ecp5: seed {s}: {reason}")
             return {"seed": s, "fmax_mhz": None, "error": reason, "cached": False,

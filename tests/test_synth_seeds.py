@@ -35,7 +35,9 @@ class _Tools:
             net = cwd / cmd[cmd.index("--json") + 1]
             assert net.exists() and not net.is_symlink()
             if seed == self.fail_seed or self.fail_seed == "all":
-                raise ToolError(f"nextpnr-ecp5 (seed {seed}) failed")
+                raise ToolError(f"nextpnr-ecp5 (seed {seed}) failed with exit 125 (full log: "
+                                f"{cwd}/nextpnr.log):\nInfo: Running router2...\nERROR: Failed "
+                                "to route arc 0.0 of net 'clk'.\n0 warnings, 1 error")
             fmax = FMAX[seed]
             clocks = {} if fmax is None else {"clk": {"achieved": fmax, "constraint": 75.0}}
             (cwd / "report.json").write_text(json.dumps({
@@ -124,6 +126,8 @@ def test_a_failed_seed_among_several_is_listed_and_the_others_go_on(tmp_path, mo
     assert r["seed"] == 3 and r["fmax_mhz"] == 66.6       # seed 2 (73.5) did not finish
     bad = r["placements"][1]
     assert bad["seed"] == 2 and bad["fmax_mhz"] is None and "seed 2" in bad["error"]
+    # the tool's reason, not only that it failed
+    assert bad["error"].endswith("nextpnr.log): ERROR: Failed to route arc 0.0 of net 'clk'.")
     assert "error" not in r["placements"][0]
     assert not (tmp_path / "pnr-75mhz-router2-seed2" / "result.json").exists()
     failing.fail_seed = "all"
