@@ -53,8 +53,8 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: again. The same netlist at speed grade 8 (the ULX3S has 6): 94.75 MHz at seed 10.
 #: Session 33: the same netlist at an 84 MHz target, seed 1: **84.41 MHz**, the figure below
 #: (``pcnnpose synth --top top --freq 84 --seeds 1 --tmg-ripup``); seed 2 at 84 stopped with a
-#: nextpnr routing error on the clock net (so did seed 12), seeds 9 and 14 at 84 gave 82.84 and
-#: 82.62, seeds 11, 13, 15 at 84 and 3, 4, 7, 8 at 85 diverged or did not finish.
+#: nextpnr routing error on the clock net (so did seed 12), seeds 9, 14, 17 at 84 gave 82.84,
+#: 82.62, 83.37, seeds 11, 13, 15, 16 at 84 and 3, 4, 7, 8 at 85 diverged or did not finish.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 84.41}
 
