@@ -29,6 +29,7 @@ class Top:
     build: object           # (PcnnParams, DetectParams, Tables or None) -> Component
     description: str
     streams: bool = True    # the i / o / summary stream interface the simulators drive
+    engine: bool = True     # holds the PCNN engine (its lanes limit the frame width)
 
     def layouts(self, params, dp):
         """``(out_layout, summary_layout)`` of a streaming top."""
@@ -100,7 +101,7 @@ TOPS = {
                     "leaf ROM): depth stream -> (T, segment id, person bit, part, weight) + "
                     "summary"),
     "neuron": Top(_neuron, "one neuron's update datapath up to its left neighbour (5 stages)",
-                  streams=False),
+                  streams=False, engine=False),
 }
 
 

@@ -17,14 +17,14 @@ class UsageError(ValueError):
     """Bad arguments or input: reported in one line, exit 2."""
 
 
-def _params(args):
-    """The commands' parameters, checked against what the hardware can be built for before
-    anything is rendered or elaborated."""
+def _params(args, engine=True):
+    """The commands' parameters; with ``engine`` (the tops built hold the PCNN engine) checked
+    against the widths its lanes can take, before anything is rendered or elaborated."""
     from golden.params import command_params
     from hw.pcnn import PcnnEngine
     params = command_params(getattr(args, "width", None), getattr(args, "height", None),
                             getattr(args, "lanes", None))
-    problem = PcnnEngine.width_problem(params)
+    problem = PcnnEngine.width_problem(params) if engine else None
     if problem is not None:
         raise UsageError(problem + (" (use --width, or fewer --lanes)" if params.lanes > 1
                                     else " (use --width)"))
@@ -257,11 +257,11 @@ def _sim_pose(rep, clip, params, frames):
 
 def cmd_verilog(args):
     from hw.tops import TOPS, verilog_of
-    params = _params(args)
     names = list(TOPS) if args.top == "all" else [args.top]
     for name in names:
         if name not in TOPS:
             raise UsageError(f"unknown top {name!r}; choose from all, {', '.join(TOPS)}")
+    params = _params(args, engine=any(TOPS[name].engine for name in names))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name in names:
@@ -320,7 +320,7 @@ def cmd_synth(args):
         raise UsageError(f"unknown top {args.top!r}; choose from {', '.join(TOPS)}")
     if args.device not in DEVICES:
         raise UsageError(f"unknown device {args.device!r}; choose from {', '.join(DEVICES)}")
-    params = _params(args)
+    params = _params(args, engine=TOPS[args.top].engine)
     if args.inventory:
         return _inventory(args, params)
     if args.seed is not None and args.seeds is not None:

@@ -495,6 +495,13 @@ def test_a_width_the_engine_cannot_take_is_refused_before_any_build(argv, tmp_pa
     assert not out.exists()
 
 
+def test_the_neuron_top_takes_any_width(tmp_path):
+    """The neuron top holds no PCNN engine, so the engine's width limit does not apply."""
+    assert main(["verilog", "--out", str(tmp_path), "--top", "neuron", "--width", "7",
+                 "--height", "5"]) == 0
+    assert "module neuron(" in (tmp_path / "neuron.v").read_text()
+
+
 def test_clip_of_the_wrong_size(tmp_path, capsys):
     folder = tmp_path / "pngs"
     folder.mkdir()
