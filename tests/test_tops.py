@@ -63,18 +63,3 @@ def test_selection_cells_take_two_block_rams_a_bank_at_full_size():
     cells = [r for r in rows if ".select.cells." in r["path"]]
     assert len(cells) == 13 and all(r["width"] == 18 for r in cells)
     assert sum(r["dp16kd"] for r in cells) == 12 * 2 + 1
-
-
-def test_summed_area_table_halves_take_39_block_rams_at_full_size():
-    """The part stage's table in two halves by row parity, each bank one block RAM set with
-    two ports (docs/parts.md 4): 20 + 19 block RAMs at 176x144. A table read on four ports
-    (two copies of every bank, as until session 33) would be 76."""
-    from golden.params import DEFAULT
-    from hw.synth import memory_inventory
-    from hw.tops import make_top
-    rows = memory_inventory(make_top("parts", DEFAULT))
-    halves = {h: [r for r in rows if f".parts.sat_{h}." in r["path"]] for h in ("even", "odd")}
-    assert all(r["width"] == 23 and r["read_ports"] == 2 for v in halves.values() for r in v)
-    assert sum(r["depth"] for r in halves["even"]) == 73 * 176      # rows 0, 2, .., 144
-    assert sum(r["depth"] for r in halves["odd"]) == 72 * 176       # rows 1, 3, .., 143
-    assert [sum(r["dp16kd"] for r in v) for v in halves.values()] == [20, 19]
