@@ -20,13 +20,12 @@ Dataflow of :class:`PartsTop`::
    bucket that selects the row of the bin-geometry and threshold ROMs.
 3. *Classify*: the ROI's bounding box is scanned in raster order (one cycle per pixel) into a
    queue of the ROI pixels found, ahead of the stepper; each ROI pixel from the queue runs a
-   fixed program of ``2L + 1`` steps, one box per step: the pixel's own 1x1 box (its
-   nearness), then each layer's two bins. A box's four corners are read at once: the table is
-   kept in two halves, its even rows and its odd rows (:class:`SatStore`, two ports each), and
-   a box's two corner rows lie one in each. A pipeline behind the reads sums the corners,
-   compares (one multiply ``n(x) * A`` per ``sil`` bin) and shifts the 2-bit node indices
-   into the leaf address; the leaf ROM gives ``(part, weight)``. A 1024-entry output FIFO
-   with credits: a pixel is only started when its result has room.
+   fixed program of ``2L + 1`` steps, one box per step, its four corners read at once (the
+   table's four read ports, :class:`SatStore`): the pixel's own 1x1 box (its nearness),
+   then each layer's two bins. A pipeline behind the reads sums the corners, compares (one
+   multiply ``n(x) * A`` per ``sil`` bin) and shifts the 2-bit node indices into the leaf
+   address; the leaf ROM gives ``(part, weight)``. A 1024-entry output FIFO with credits: a
+   pixel is only started when its result has room.
 """
 
 import numpy as np
@@ -359,8 +358,7 @@ class Parts(wiring.Component):
         for k in range(1, SatStore.LATENCY):
             m.d.sync += [pipe[k][n].eq(pipe[k - 1][n]) for n in range(len(pipe[k]))]
         bv, bidx, brow, btop, bodd, bend = pipe[-1]
-        # the word of row H (in the other half) for an entry of row H - 1: one row on when H
-        # is even ((H - 1) >> 1 = H / 2 - 1), the same word when it is odd
+        # row H's word for an entry of row H - 1: the next word of that half, or one row on
         dup_off = W if H % 2 == 0 else 0
         building = (state == BUILD) | (state == DRAIN)
         above = Mux(btop, 0, Mux(bodd, sat[0].b_data, sat[1].b_data))
