@@ -28,7 +28,6 @@ Dataflow of :class:`PartsTop`::
    pixel is only started when its result has room.
 """
 
-import numpy as np
 from amaranth.hdl import Array, Cat, Const, Module, Mux, Shape, Signal, signed
 from amaranth.lib import data, stream, wiring
 from amaranth.lib.fifo import SyncFIFOBuffered
@@ -53,8 +52,8 @@ from .layouts import (
 from .pcnn import check_params
 from .streams import SkidBuffer
 
-__all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "corner_rows_problem",
-           "sat_bits", "FIFO_DEPTH", "DIV_STEPS"]
+__all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "sat_bits",
+           "FIFO_DEPTH", "DIV_STEPS"]
 
 #: The part labels' output FIFO (one block RAM). The selection's second pass, which the labels
 #: are merged into, passes every pixel before the ROI's first at one a cycle while the
@@ -81,59 +80,35 @@ def check_tables(component, params, tables):
     if params.width > 256 or params.height > 256:
         component._MustUse__silence = True
         raise ValueError("the part stage's coordinates are 8-bit: frames up to 256x256")
-    problem = corner_rows_problem(tables, params.height)
-    if problem:
-        component._MustUse__silence = True
-        raise ValueError(problem)
     return params, tables
 
 
-def corner_rows_problem(tables, height):
-    """Why :class:`Parts` cannot take ``tables`` at frames ``height`` rows high, or None. A box
-    sum reads two rows of the table at once, one from its even rows' half and one from its odd
-    rows' (:class:`SatStore`): rows ``y + y0 - 1`` and ``y + y1`` clamped to the frame (``-1``
-    is the zero row, not read; the bottom row may be read as its copy, row ``height``). That
-    holds for a bin an odd number of rows high, as every bin of
-    ``golden.features.bin_geometry`` is (``2 hy + 1``, or cut by the frame); checked here for
-    every bin, scale and pixel row."""
-    ys = np.arange(height)
-    for k, row in enumerate(tables.geometry):
-        for j, (_x0, _x1, y0, y1, _area) in enumerate(row):
-            ra = np.clip(ys + y1, -1, height - 1)
-            rb = np.clip(ys + y0 - 1, -1, height - 1)
-            bad = (rb >= 0) & (ra % 2 == rb % 2) & (ra != height - 1)
-            if bad.any():
-                return (f"the part stage cannot take bin {j} at scale bucket {k}: rows "
-                        f"{y0}..{y1} are {y1 - y0 + 1} high, an even number, so at pixel row "
-                        f"{int(ys[bad][0])} both of its corner rows lie in the same half of the "
-                        f"summed-area table (bins must be an odd number of rows high)")
-    return None
-
-
 class SatStore(wiring.Component):
-    """One half of the summed-area table (its even or its odd rows, :class:`Parts`): ``depth``
-    words in banks of ``bank_depth``, with two ports: port A reads or writes, port B reads. All
-    reads have latency :attr:`LATENCY` (address, block RAM, bank output and bank multiplexer
-    registered); a write presented in cycle c is visible to reads presented from cycle c + 1
-    on. Port A's data is undefined after a cycle that writes.
+    """A frame-sized table in banks of ``bank_depth`` words with four read ports: port A reads
+    or writes (a write goes to every copy), ports B, C and D read. All reads have latency
+    :attr:`LATENCY` (address, block RAM, bank output and bank multiplexer registered); a write
+    presented in cycle c is visible to reads presented from cycle c + 1 on. Port C's data is
+    undefined after a cycle that writes (the write takes that port's address in the block
+    RAM); ports A, B and D read normally meanwhile.
 
-    Each bank is a true-dual-port block RAM, one port that reads or writes and one that
-    reads. On an ECP5 (a platform whose ``family`` is ``"ecp5"``: the amaranth-boards ULX3S,
-    and :data:`hw.synth.ECP5` for ``pcnnpose synth``) the banks are ``DP16KD`` primitives
-    wired here (:func:`dp16kd_bank`, their output register inside the block RAM); elsewhere
-    (simulation, Verilog for Verilator and Icarus) a behavioural memory with a write port and
-    two read ports.
+    Four reads need two copies of each bank, each a true-dual-port block RAM with one port
+    that reads or writes and one that reads. Yosys's memory mapping (0.70) does not fold a
+    write port into a read port, so it would give every read port its own copy: on an ECP5
+    (a platform whose ``family`` is ``"ecp5"``: the amaranth-boards ULX3S, and
+    :data:`hw.synth.ECP5` for ``pcnnpose synth``) the banks are ``DP16KD`` primitives wired
+    here (:func:`dp16kd_bank`, their output register inside the block RAM); elsewhere
+    (simulation, Verilog for Verilator and Icarus) a behavioural memory with four read ports.
 
     Members
     -------
     a_addr, a_wdata, a_we : In
     a_data : Out
-    b_addr : In
-    b_data : Out
+    b_addr, c_addr, d_addr : In
+    b_data, c_data, d_data : Out
     """
 
     LATENCY = 4
-    PORTS = "ab"
+    PORTS = "abcd"
 
     def __init__(self, width, depth, bank_depth=2048):
         self._width = width
@@ -152,12 +127,13 @@ class SatStore(wiring.Component):
         nbanks = (self._depth + bd - 1) // bd
         abits = (bd - 1).bit_length()
         w = self._width
-        # registered inputs
+        # registered inputs; port C's block-RAM port is the second copy's write port
         addr = {n: Signal(range(self._depth), name=f"{n}a") for n in self.PORTS}
         ad = Signal(w)
         awe = Signal()
         m.d.sync += [addr["a"].eq(self.a_addr), addr["b"].eq(self.b_addr),
-                     ad.eq(self.a_wdata), awe.eq(self.a_we)]
+                     addr["c"].eq(Mux(self.a_we, self.a_addr, self.c_addr)),
+                     addr["d"].eq(self.d_addr), ad.eq(self.a_wdata), awe.eq(self.a_we)]
         sel = {}
         for n in self.PORTS:
             s1, s2 = Signal(range(nbanks), name=f"s{n}1"), Signal(range(nbanks), name=f"s{n}2")
@@ -170,8 +146,10 @@ class SatStore(wiring.Component):
             we_k = awe & ((addr["a"] >> abits) == k)
             outs = {n: Signal(w, name=f"q{n}{k}") for n in self.PORTS}
             if ecp5:
-                dp16kd_bank(m, f"bank{k}", depth_k, w, low(addr["a"]), ad, we_k, outs["a"],
-                            low(addr["b"]), outs["b"])
+                # copy 0: A (read/write) + B, copy 1: C (read, or the write) + D
+                for c, (p0, p1) in enumerate((("a", "b"), ("c", "d"))):
+                    dp16kd_bank(m, f"bank{k}_{c}", depth_k, w, low(addr[p0]), ad, we_k,
+                                outs[p0], low(addr[p1]), outs[p1])
             else:
                 mem = Memory(shape=w, depth=depth_k, init=[])
                 m.submodules[f"bank{k}"] = mem
@@ -194,7 +172,7 @@ class SatStore(wiring.Component):
 
 
 def dp16kd_bank(m, name, depth, width, addr0, wdata, we, q0, addr1, q1):
-    """One table bank in ECP5 ``DP16KD`` block RAMs (true dual port): port A (address
+    """One copy of a table bank in ECP5 ``DP16KD`` block RAMs (true dual port): port A (address
     ``addr0``) writes ``wdata`` when ``we``, else reads into ``q0``; port B reads ``addr1``
     into ``q1``. Each port reads with two cycles of latency (the array, then the block RAM's
     own output register: ``REGMODE OUTREG``), as the behavioural bank's read port and output
@@ -278,11 +256,8 @@ class Parts(wiring.Component):
         # comparisons: box sums (< 2**SB), n(x) * A and thresholds x area (< 2**(8 + area bits))
         wide = signed(max(SB, 8 + Shape.cast(gl["area"].shape).width) + 2)
 
-        # ---- memories: the table's even rows and its odd rows, each a store of two ports (a
-        # box's two corner rows are one of each, below), with row H, a copy of row H - 1 (the
-        # table below the frame), in the half of its parity
-        sat = [SatStore(SB, W * ((H + 2 - h) // 2)) for h in (0, 1)]
-        m.submodules.sat_even, m.submodules.sat_odd = sat
+        # ---- memories
+        m.submodules.sat = sat = SatStore(SB, P)
         m.submodules.roi = roi_mem = Memory(shape=1, depth=P, init=[])
         roi_wr = roi_mem.write_port()
         roi_rd = roi_mem.read_port()
@@ -319,8 +294,6 @@ class Parts(wiring.Component):
         bx = Signal(range(W))
         by = Signal(range(H))
         bi = Signal(range(P))
-        # the row's first word in its half of the table: (by >> 1) * W
-        rb = Signal(range(W * ((H + 2) // 2)))
         rowsum = Signal(SB)
         is_roi = inp.person & (inp.s != 0)
         n_in = Mux(is_roi, inp.s, 0)
@@ -334,8 +307,6 @@ class Parts(wiring.Component):
                          rowsum.eq(row_new)]
             with m.If(bx == W - 1):
                 m.d.sync += by.eq(by + 1)
-                with m.If(by[0]):
-                    m.d.sync += rb.eq(rb + W)
             with m.If(is_roi):
                 m.d.sync += [count.eq(count + 1), nsum.eq(nsum + inp.s)]
                 with m.If(bx < xmin):
@@ -346,24 +317,17 @@ class Parts(wiring.Component):
                     m.d.sync += ymin.eq(by)
                 with m.If(by > ymax):
                     m.d.sync += ymax.eq(by)
-        # the beat's table entry waits LATENCY cycles for the entry above it (in the other
-        # half); the entry's word in its half, the row's parity, and whether it is the last
-        # row (whose entries go into row H as well)
-        pipe = [(Signal(name=f"b{k}_v"), Signal(range(W * ((H + 2) // 2)), name=f"b{k}_i"),
-                 Signal(SB, name=f"b{k}_r"), Signal(name=f"b{k}_top"), Signal(name=f"b{k}_odd"),
-                 Signal(name=f"b{k}_end"))
+        # the beat's table entry waits LATENCY cycles for the entry above it
+        pipe = [(Signal(name=f"b{k}_v"), Signal(range(P), name=f"b{k}_i"),
+                 Signal(SB, name=f"b{k}_r"), Signal(name=f"b{k}_top"))
                 for k in range(SatStore.LATENCY)]
-        m.d.sync += [pipe[0][0].eq(fire), pipe[0][1].eq(rb + bx), pipe[0][2].eq(row_new),
-                     pipe[0][3].eq(by == 0), pipe[0][4].eq(by[0]), pipe[0][5].eq(by == H - 1)]
+        m.d.sync += [pipe[0][0].eq(fire), pipe[0][1].eq(bi), pipe[0][2].eq(row_new),
+                     pipe[0][3].eq(by == 0)]
         for k in range(1, SatStore.LATENCY):
-            m.d.sync += [pipe[k][n].eq(pipe[k - 1][n]) for n in range(len(pipe[k]))]
-        bv, bidx, brow, btop, bodd, bend = pipe[-1]
-        # row H's word for an entry of row H - 1: the next word of that half, or one row on
-        dup_off = W if H % 2 == 0 else 0
+            m.d.sync += [pipe[k][n].eq(pipe[k - 1][n]) for n in range(4)]
+        bv, bidx, brow, btop = pipe[-1]
         building = (state == BUILD) | (state == DRAIN)
-        above = Mux(btop, 0, Mux(bodd, sat[0].b_data, sat[1].b_data))
-        # the row above the input beat's: the same row base in the other half for an odd row
-        above_addr = Mux(by[0], rb, rb - W) + bx
+        above = Mux(btop, 0, sat.b_data)
         m.d.comb += [roi_wr.addr.eq(bi), roi_wr.data.eq(is_roi), roi_wr.en.eq(fire)]
 
         # ---- classify: sequencer, I0 (step) .. I1 (geometry) .. I2 (corners) .. +LATENCY
@@ -481,62 +445,41 @@ class Parts(wiring.Component):
         def clamp(v, top):
             return Mux(v < -1, -1, Mux(v > top, top, v))
 
-        # the box's four corners: (y1, x1), (y0 - 1, x1), (y1, x0 - 1), (y0 - 1, x0 - 1), the
-        # rows clamped to -1 (the zero row: no read) .. H - 1. The two rows are read from the
-        # two halves of the table, so they must differ in parity: a box is an odd number of
-        # rows high (2 hy + 1), unless clamped at the frame's bottom, where row H (a copy of
-        # row H - 1) is read instead of H - 1 when the other row has H - 1's parity
-        # (check_tables makes sure nothing else can meet). Each compare from the sums, beside
-        # the clamps: `sub` for the bottom row H
+        # the box's four corners: (y1, x1), (y0 - 1, x1), (y1, x0 - 1), (y0 - 1, x0 - 1)
         cx1, cx0 = Signal(signed(10)), Signal(signed(10))
         cya, cyb = Signal(signed(10)), Signal(signed(10))
-        va, vb = Signal(signed(10)), Signal(signed(10))
-        m.d.comb += [va.eq(i1["y"] + g.y1), vb.eq(i1["y"] + g.y0),
-                     cx1.eq(clamp(i1["x"] + g.x1, W - 1)), cx0.eq(clamp(i1["x"] + g.x0, W - 1)),
-                     cya.eq(clamp(va, H - 1)), cyb.eq(clamp(vb, H - 1))]
-        sub = (va >= H - 1) & (vb >= 0) & ((vb >= H - 1) | (vb[0] == (H - 1) % 2))
+        m.d.comb += [cx1.eq(clamp(i1["x"] + g.x1, W - 1)), cx0.eq(clamp(i1["x"] + g.x0, W - 1)),
+                     cya.eq(clamp(i1["y"] + g.y1, H - 1)), cyb.eq(clamp(i1["y"] + g.y0, H - 1))]
         i2 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
-                  cx1=Signal(range(W)), cx0=Signal(range(W)), cya=Signal(range(H + 1)),
+                  cx1=Signal(range(W)), cx0=Signal(range(W)), cya=Signal(range(H)),
                   cyb=Signal(range(H)), z=Signal(4))
         m.d.sync += [i2["v"].eq(i1["v"]), i2["box"].eq(i1["box"]), i2["area"].eq(g.area),
-                     i2["cx1"].eq(cx1[:8]), i2["cx0"].eq(cx0[:8]),
-                     i2["cya"].eq(Mux(sub, H, cya)), i2["cyb"].eq(cyb[:8]),
+                     i2["cx1"].eq(cx1[:8]), i2["cx0"].eq(cx0[:8]), i2["cya"].eq(cya[:8]),
+                     i2["cyb"].eq(cyb[:8]),
                      i2["z"].eq(Cat((cx1 < 0) | (cya < 0), (cx1 < 0) | (cyb < 0),
                                     (cx0 < 0) | (cya < 0), (cx0 < 0) | (cyb < 0)))]
-        # the words in the halves: row y's entry x is word (y >> 1) * W + x of half y % 2.
-        # Half `odd` (row a's) reads corners a and c, the other b and d
-        odd = i2["cya"][0]
-        ra, rb_ = i2["cya"] >> 1, i2["cyb"] >> 1
-        caddr = {"a": ra * W + i2["cx1"], "b": rb_ * W + i2["cx1"],
-                 "c": ra * W + i2["cx0"], "d": rb_ * W + i2["cx0"]}
-        # SatStore port A: the build's writes (the beat's half, and row H's copy in the other),
-        # or a corner read; port B: the build's read of the row above, or a corner read
-        for h, half in enumerate(sat):
-            mine = odd if h else ~odd
-            own = bodd if h else ~bodd
-            m.d.comb += [
-                half.a_addr.eq(Mux(building, Mux(own, bidx, bidx + dup_off),
-                                   Mux(mine, caddr["a"], caddr["b"]))),
-                half.a_wdata.eq(brow + above),
-                half.a_we.eq(bv & building & (own | bend)),
-                half.b_addr.eq(Mux(building, above_addr, Mux(mine, caddr["c"], caddr["d"]))),
-            ]
+        corner = {"a": (i2["cya"], i2["cx1"]), "b": (i2["cyb"], i2["cx1"]),
+                  "c": (i2["cya"], i2["cx0"]), "d": (i2["cyb"], i2["cx0"])}
+        caddr = {n: y * W + x for n, (y, x) in corner.items()}
+        # SatStore port A: the build's writes, or a corner read; port B: the build's read of
+        # the row above, or a corner read; ports C and D: corner reads
+        m.d.comb += [
+            sat.a_addr.eq(Mux(building, bidx, caddr["a"])), sat.a_wdata.eq(brow + above),
+            sat.a_we.eq(bv & building),
+            sat.b_addr.eq(Mux(building, bi - W, caddr["b"])),
+            sat.c_addr.eq(caddr["c"]), sat.d_addr.eq(caddr["d"]),
+        ]
         # the step's data comes back LATENCY cycles after I2
         dl = [dict(v=Signal(name=f"d{k}_v"), box=Signal(range(NB), name=f"d{k}_box"),
-                   area=Signal(gl["area"].shape, name=f"d{k}_area"), z=Signal(4, name=f"d{k}_z"),
-                   odd=Signal(name=f"d{k}_odd"))
+                   area=Signal(gl["area"].shape, name=f"d{k}_area"), z=Signal(4, name=f"d{k}_z"))
               for k in range(SatStore.LATENCY)]
-        src = dict(i2, odd=odd)
+        src = i2
         for st in dl:
             m.d.sync += [st[n].eq(src[n]) for n in st]
             src = st
         d = dl[-1]
         # box sum: (A - B) - (C - D), a corner outside the frame (row or column -1) reads 0
-        da, db = Mux(d["odd"], sat[1].a_data, sat[0].a_data), Mux(d["odd"], sat[0].a_data,
-                                                                   sat[1].a_data)
-        dc, dd_ = Mux(d["odd"], sat[1].b_data, sat[0].b_data), Mux(d["odd"], sat[0].b_data,
-                                                                   sat[1].b_data)
-        cv = {n: Mux(d["z"][k], 0, v) for k, (n, v) in enumerate(zip("abcd", (da, db, dc, dd_)))}
+        cv = {n: Mux(d["z"][k], 0, getattr(sat, f"{n}_data")) for k, n in enumerate("abcd")}
         right, left = Signal(signed(SB + 1)), Signal(signed(SB + 1))
         m.d.comb += [right.eq(cv["a"] - cv["b"]), left.eq(cv["c"] - cv["d"])]
         s7 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
@@ -654,7 +597,7 @@ class Parts(wiring.Component):
             with m.Case(SUM):
                 with m.If(self.summary.ready):
                     m.d.sync += [sum_valid.eq(0), state.eq(BUILD), busy.eq(0), bx.eq(0),
-                                 by.eq(0), bi.eq(0), rb.eq(0), count.eq(0), nsum.eq(0),
+                                 by.eq(0), bi.eq(0), count.eq(0), nsum.eq(0),
                                  xmin.eq(W - 1), xmax.eq(0), ymin.eq(H - 1), ymax.eq(0)]
         return m
 

@@ -163,25 +163,27 @@ def test_parts_top_full_size_demo_clip():
 
 def _sat_program(rng, depth, width, n=600):
     """Random cycles for :class:`SatStore`: runs of writes (port B reading meanwhile, as the
-    table's build reads the row above) and runs of reads on both ports."""
+    table's build reads the row above) and runs of reads on all four ports."""
     prog = []
     while len(prog) < n:
         write = rng.random() < 0.4
         for _ in range(int(rng.integers(1, 30))):
-            a, b = (int(v) for v in rng.integers(0, depth, 2))
-            prog.append((a, int(rng.integers(0, 1 << width)) if write else 0, int(write), b))
+            a, b, c, d = (int(v) for v in rng.integers(0, depth, 4))
+            prog.append((a, int(rng.integers(0, 1 << width)) if write else 0, int(write),
+                         b, c, d))
     return prog[:n]
 
 
 def _sat_check(prog, outs, depth):
     """Each read presented in cycle k comes out LATENCY cycles later with every write
-    presented before k (port A is not defined after a writing cycle). Returns reads checked."""
+    presented before k (port C is not defined after a writing cycle). Returns reads checked."""
     mem = [0] * depth
     checked = 0
-    for k, (a, wd, we, b) in enumerate(prog):
+    for k, (a, wd, we, b, c, d) in enumerate(prog):
         if k + SatStore.LATENCY < len(outs):
             got = outs[k + SatStore.LATENCY]
-            want = {"a": None if we else mem[a], "b": mem[b]}
+            want = {"a": None if we else mem[a], "b": mem[b], "c": None if we else mem[c],
+                    "d": mem[d]}
             for n, v in want.items():
                 if v is not None:
                     assert got[n] == v, f"cycle {k}, port {n}: {got[n]} != {v}"
@@ -192,29 +194,30 @@ def _sat_check(prog, outs, depth):
 
 
 @pytest.mark.parametrize("depth, bank_depth", [(300, 64), (2048 + 700, 2048)])
-def test_sat_store_two_ports_behavioural(depth, bank_depth):
+def test_sat_store_four_ports_behavioural(depth, bank_depth):
     dut = SatStore(20, depth, bank_depth=bank_depth)
     prog = _sat_program(np.random.default_rng(2), depth, 20)
     outs = []
 
     async def bench(ctx):
-        for a, wd, we, b in prog:
-            for sig, v in ((dut.a_addr, a), (dut.a_wdata, wd), (dut.a_we, we), (dut.b_addr, b)):
+        for a, wd, we, b, c, d in prog:
+            for sig, v in ((dut.a_addr, a), (dut.a_wdata, wd), (dut.a_we, we), (dut.b_addr, b),
+                           (dut.c_addr, c), (dut.d_addr, d)):
                 ctx.set(sig, v)
-            outs.append({n: ctx.get(getattr(dut, f"{n}_data")) for n in "ab"})
+            outs.append({n: ctx.get(getattr(dut, f"{n}_data")) for n in "abcd"})
             await ctx.tick()
 
     sim = Simulator(dut)
     sim.add_clock(1e-8)
     sim.add_testbench(bench)
     sim.run()
-    assert _sat_check(prog, outs, depth) > 700
+    assert _sat_check(prog, outs, depth) > 1000
 
 
 @pytest.mark.skipif(shutil.which("iverilog") is None, reason="needs Icarus Verilog")
 @pytest.mark.parametrize("depth, bank_depth, width", [(2048 + 700, 2048, 23), (1500, 1024, 20)])
-def test_sat_store_two_ports_ecp5_primitives(tmp_path, depth, bank_depth, width):
-    """The ECP5 build's table half (DP16KD primitives, x9 and x18 banks) in Icarus with a
+def test_sat_store_four_ports_ecp5_primitives(tmp_path, depth, bank_depth, width):
+    """The ECP5 build's table (DP16KD primitives, x9 and x18 banks) in Icarus with a
     behavioural DP16KD model (tests/models/dp16kd.v), against the same rule."""
     from amaranth.back import verilog
 
@@ -225,23 +228,24 @@ def test_sat_store_two_ports_ecp5_primitives(tmp_path, depth, bank_depth, width)
     (tmp_path / "sat.v").write_text(v)
     prog = _sat_program(np.random.default_rng(3), depth, width)
     (tmp_path / "prog.hex").write_text("".join(
-        f"{a:05x}{wd:08x}{we:01x}{b:05x}\n" for a, wd, we, b in prog))
+        f"{a:05x}{wd:08x}{we:01x}{b:05x}{c:05x}{d:05x}\n" for a, wd, we, b, c, d in prog))
     n = len(prog)
     ab = (depth - 1).bit_length()
     (tmp_path / "tb.v").write_text(f"""
 module tb;
   reg clk = 0, rst = 0;
-  reg [75:0] prog [0:{n - 1}];
+  reg [115:0] prog [0:{n - 1}];
   integer k = 0, f;
-  wire [75:0] p = prog[k];
-  wire [{width - 1}:0] qa, qb;
-  sat dut(.clk(clk), .rst(rst), .a_addr(p[{56 + ab - 1}:56]), .a_wdata(p[{24 + width - 1}:24]),
-          .a_we(p[20]), .b_addr(p[{ab - 1}:0]), .a_data(qa), .b_data(qb));
+  wire [115:0] p = prog[k];
+  wire [{width - 1}:0] qa, qb, qc, qd;
+  sat dut(.clk(clk), .rst(rst), .a_addr(p[{96 + ab - 1}:96]), .a_wdata(p[{64 + width - 1}:64]),
+          .a_we(p[60]), .b_addr(p[{40 + ab - 1}:40]), .c_addr(p[{20 + ab - 1}:20]),
+          .d_addr(p[{ab - 1}:0]), .a_data(qa), .b_data(qb), .c_data(qc), .d_data(qd));
   initial begin
     $readmemh("prog.hex", prog);
     f = $fopen("out.txt", "w");
     for (k = 0; k < {n}; k = k + 1) begin
-      #1 $fwrite(f, "%0d %0d\\n", qa, qb);
+      #1 $fwrite(f, "%0d %0d %0d %0d\\n", qa, qb, qc, qd);
       #4 clk = 1;
       #5 clk = 0;
     end
@@ -254,10 +258,10 @@ endmodule
     subprocess.run(["iverilog", "-g2012", "-o", "sim.vvp", "tb.v", "sat.v", str(model)],
                    cwd=tmp_path, check=True, capture_output=True)
     subprocess.run(["vvp", "-n", "sim.vvp"], cwd=tmp_path, check=True, capture_output=True)
-    outs = [dict(zip("ab", map(int, line.split())))
+    outs = [dict(zip("abcd", map(int, line.split())))
             for line in (tmp_path / "out.txt").read_text().splitlines()]
     assert len(outs) == n
-    assert _sat_check(prog, outs, depth) > 700
+    assert _sat_check(prog, outs, depth) > 1000
 
 
 def test_parts_checks_its_tables():
@@ -269,29 +273,6 @@ def test_parts_checks_its_tables():
     p = Parts(tables, P24)
     p._MustUse__silence = True          # built only to read its step count
     assert p.steps == 3
-
-
-def test_parts_refuses_a_bin_an_even_number_of_rows_high():
-    """A box's two corner rows are read from the table's two halves (even and odd rows) at
-    once, so a bin whose corner rows can share a parity inside the frame is refused with the
-    reason; golden's bins are 2 hy + 1 rows high, and the full-size model's tables pass."""
-    from dataclasses import replace
-
-    from hw.parts import corner_rows_problem
-    tables = random_model(1, np.random.default_rng(0)).tables(*nominal_focal(P24), P24)
-    assert corner_rows_problem(tables, P24.height) is None
-    full = Model.load().tables(*nominal_focal(DEFAULT))
-    assert corner_rows_problem(full, DEFAULT.height) is None
-    geom = [list(row) for row in tables.geometry]
-    x0, x1, y0, y1, _ = geom[5][1]
-    geom[5][1] = (x0, x1, -1, 2, (x1 - x0 + 1) * 4)           # 4 rows high
-    bad = replace(tables, geometry=tuple(tuple(r) for r in geom))
-    with pytest.raises(ValueError, match="bin 1 at scale bucket 5: rows -1..2 are 4 high"):
-        Parts(bad, P24)
-    # cut by the frame's bottom it is fine: rows H - 4 .. H + 3 at every pixel row
-    geom[5][1] = (x0, x1, P24.height - 4, P24.height + 3, (x1 - x0 + 1) * 8)
-    assert corner_rows_problem(replace(tables, geometry=tuple(tuple(r) for r in geom)),
-                               P24.height) is None
 
 
 def test_short_frame_does_not_overwrite_counts_in_use():
