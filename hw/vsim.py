@@ -26,12 +26,29 @@ from .toolchain import (
     verilator_env,
 )
 
-__all__ = ["VerilatorSim", "pack", "unpack", "words_of", "timeout_cycles"]
+__all__ = ["VerilatorSim", "pack", "unpack", "words_of", "timeout_cycles", "prune_objects"]
 
 HARNESS = Path(__file__).resolve().parent / "harness.cpp"
 
 #: The module the harness drives: the top behind one register on each of its inputs.
 SHELL = "pcnnpose_sim"
+
+
+#: What a finished build no longer needs: precompiled headers (two of about 70 MB each per
+#: model), objects and archives. A cached model is only ever run, never rebuilt in place (a
+#: changed configuration gets a folder of its own), and CI machines have seen little disk.
+PRUNED = ("*.gch", "*.o", "*.a")
+
+
+def prune_objects(obj_dir):
+    """Delete the build intermediates (:data:`PRUNED`) from a finished model's ``obj`` folder;
+    the harness and the generated C++ stay. Returns the bytes freed."""
+    freed = 0
+    for pattern in PRUNED:
+        for f in Path(obj_dir).glob(pattern):
+            freed += f.stat().st_size
+            f.unlink()
+    return freed
 
 
 def input_shell(top, in_bits, out_bits, sum_bits):
@@ -199,6 +216,7 @@ class VerilatorSim:
         run_tool(cmd, cwd=self.dir, env=verilator_env(), log=self.dir / "build.log",
                  what="verilator build")
         os.replace(self.dir / "obj" / "harness.partial", self.exe)
+        prune_objects(self.dir / "obj")
         self.build_seconds = time.time() - t
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,

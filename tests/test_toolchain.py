@@ -119,3 +119,24 @@ def test_build_lock_lets_one_builder_at_a_time_into_a_folder(tmp_path):
     assert not errors
     assert len(builds) == 1 and made.read_text() == builds[0]
     assert (d / ".lock").exists()
+
+
+def test_a_finished_verilator_build_keeps_only_what_runs(tmp_path, monkeypatch):
+    """A cached model keeps its harness, not the build's precompiled headers and objects (two
+    headers of about 70 MB each per full-size model filled a CI machine's disk); the pruned
+    model still runs and matches golden."""
+    import numpy as np
+
+    import hw.vsim
+    from golden.params import DEFAULT
+    from sim.host import Host
+    monkeypatch.setattr(hw.vsim, "BUILD", tmp_path)
+    params = DEFAULT.replace(width=18, height=6)
+    c = Host("verilator", params, top="pcnn", log=None)
+    obj = c.backend.exe.parent
+    left = sorted(p.name for pattern in hw.vsim.PRUNED for p in obj.glob(pattern))
+    assert left == []
+    assert sum(f.stat().st_size for f in obj.iterdir()) < 30e6
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 4096, size=(2, 6, 18)).astype(np.uint16)
+    assert c.run(frames).mismatches == 0
