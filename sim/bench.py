@@ -168,7 +168,7 @@ def markdown(res):
         ("sustained cycles per pixel, whole chip (stages overlapped; steady state, and over the "
          "whole run with fill and drain)",
          f"{c['steady_interval_cycles_per_pixel']}; {c['interval_cycles_per_pixel']}"),
-        ("frames per second at Fmax", f"{c['fps_at_fmax']} sustained, "
+        ("frames per second at Fmax", f"{c['fps_at_fmax']} in the steady state, "
          f"{c['fps_at_fmax_worst_frame']} at the slowest frame ({c['fmax_mhz']} MHz)"),
         ("PCNN engine alone, cycles per pixel (demo + stand-in, mean / max)",
          f"{pc['cycles_per_pixel_mean']} / {pc['cycles_per_pixel_max']}"),

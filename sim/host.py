@@ -293,7 +293,8 @@ class Report:
             + ", ".join(f"{k} {v}" for k, v in j["mismatches_by_stage"].items()) + ")",
             f"busiest stage's cycles per frame (max; stalls excluded): "
             f"{j['cycles_per_frame']['total']} = {j['cycles_per_pixel']['total']} cycles/pixel",
-            f"sustained interval over the run (every stage overlapped, drain included): "
+            f"whole-run interval (first beat in to last summary out, over the frames; fill "
+            f"and drain included): "
             f"{j['interval_cycles']} cycles/frame = {j['interval_cycles_per_pixel']} cycles/pixel",
             (f"steady-state interval (first summary to last, fill and drain left out): "
              f"{j['steady_interval_cycles']} cycles/frame = "
@@ -302,8 +303,8 @@ class Report:
              else "steady-state interval: needs Verilator and at least 2 frames"),
             (f"at the recorded Fmax of {j['fmax_mhz']} MHz (hw.synth.MEASURED_FMAX_MHZ, "
              f"{self.top}, {self.params.lanes} lanes): "
-             f"{j['fps_at_fmax']} frames/s sustained, {j['fps_at_fmax_worst_frame']} at the "
-             f"slowest frame" if j["fmax_mhz"] else
+             f"{j['fps_at_fmax']} frames/s in the steady state, "
+             f"{j['fps_at_fmax_worst_frame']} at the slowest frame" if j["fmax_mhz"] else
              "frames/s at Fmax: no Fmax recorded for this top and frame size"),
             f"simulation: {j['sim_seconds']} s for {j['frames']} frame(s) = "
             f"{j['sim_frames_per_s']} frames/s ({j['sim_cycles_per_s']} cycles/s); "

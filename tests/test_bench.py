@@ -23,7 +23,7 @@ def test_markdown_table_has_every_figure():
     t = markdown(res)
     lines = t.strip().splitlines()
     assert lines[0] == "| what | figure |" and len(lines) == 11
-    for text in ("pcnn 6.1 / 6.5", "440.0 sustained", "| 5.9; 6.4 |", "15195 LUTs",
+    for text in ("pcnn 6.1 / 6.5", "440.0 in the steady state", "| 5.9; 6.4 |", "15195 LUTs",
                  "70.0 s for 329000", "2.5 / 9.0 full frames/s", "80.0 frames/s"):
         assert text in t
     del res["resources"], res["training"]
