@@ -8,6 +8,7 @@ every summary bit still reaches a pin, so nothing is optimised away.
 
 import json
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -181,6 +182,68 @@ def report_figures(report):
             "dsps": used("MULT18X18D"), "fmax_mhz": round(min(clk), 2) if clk else None}
 
 
+#: The clock targets :func:`endpoints_short` is asked about in every placement's figures.
+HEADROOM_MHZ = (90, 95, 100)
+
+_HIST_LEGEND = re.compile(r"\* represents (\d+) endpoint")
+_HIST_ROW = re.compile(r"\[\s*(-?\d+),\s*(-?\d+)\)\s*\|(\**)(\+?)")
+
+
+def slack_histogram(log_text):
+    """The last slack histogram in a nextpnr log: one ``(lo_ps, hi_ps, min, max)`` a bin, its
+    slack range and its number of timing endpoints as bounds (nextpnr draws ``floor(count *
+    width / peak)`` stars of ``peak / width`` endpoints each, rounded down in its legend, and a
+    ``+`` for a remainder). An empty list when the log has none (a run stopped before the
+    end)."""
+    _, sep, tail = log_text.rpartition("Slack histogram:")
+    if not sep:
+        return []
+    m = _HIST_LEGEND.search(tail)
+    if not m:
+        return []
+    unit = int(m.group(1))
+    bins = []
+    for line in tail.splitlines():
+        r = _HIST_ROW.search(line)
+        if r is None:
+            if bins:
+                break         # the histogram ends at its first other line
+            continue
+        lo, hi, stars, plus = int(r.group(1)), int(r.group(2)), len(r.group(3)), r.group(4)
+        n_min = stars * unit + (1 if plus else 0)
+        n_max = (stars + 1) * (unit + 1) - 1 if plus else stars * (unit + 1)
+        bins.append((lo, hi, n_min, n_max))
+    return bins
+
+
+def endpoints_short(bins, target_mhz, placed_mhz):
+    """``(min, max)`` of the endpoints of a placement made at a ``placed_mhz`` constraint whose
+    slack is too small for ``target_mhz``: below ``1/placed - 1/target``. The bin that holds
+    that slack counts only in the maximum. The slacks are of this routing, which nextpnr
+    optimised for ``placed_mhz``; a placement made at the higher target would differ."""
+    need = 1e6 / placed_mhz - 1e6 / target_mhz
+    return (sum(b[2] for b in bins if b[1] <= need),
+            sum(b[3] for b in bins if b[0] < need))
+
+
+def headroom(log_text, placed_mhz):
+    """The figures of :func:`slack_histogram` a placement's result keeps: the endpoints
+    ``[min, max]`` in all and, for each of :data:`HEADROOM_MHZ`, those too slow for it. None
+    without a histogram."""
+    bins = slack_histogram(log_text)
+    if not bins:
+        return None
+    return {"endpoints": [sum(b[2] for b in bins), sum(b[3] for b in bins)],
+            "bin_ps": bins[0][1] - bins[0][0],
+            "short_of": {f"{f:g}": list(endpoints_short(bins, f, placed_mhz))
+                         for f in HEADROOM_MHZ}}
+
+
+def _headroom_of(p, freq_mhz):
+    log = p / "nextpnr.log"
+    return headroom(log.read_text(errors="replace"), freq_mhz) if log.exists() else None
+
+
 class _Ecp5Target:
     """What ``elaborate(platform)`` sees when ``pcnnpose synth`` builds for an ECP5 without a
     board: only the family, so that components use the ECP5 primitives they have
@@ -266,6 +329,8 @@ def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, lo
     result = p / "result.json"
     if result.exists():
         r = json.loads(result.read_text())
+        if "headroom" not in r:             # a placement made before the figure was kept
+            r["headroom"] = _headroom_of(p, freq_mhz)
         if log:
             log(f"nextpnr-ecp5: seed {seed}: {r['fmax_mhz']} MHz (cached, {p})")
         return {**r, "cached": True}
@@ -287,7 +352,8 @@ def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, lo
               *(["--tmg-ripup"] if tmg_ripup else [])],
              cwd=p, log=p / "nextpnr.log", what=f"nextpnr-ecp5 (seed {seed})", timeout=timeout)
     r = {**report_figures(json.loads((p / "report.json").read_text())),
-         "seed": seed, "nextpnr_seconds": round(time.time() - t, 1), "report_dir": str(p)}
+         "seed": seed, "nextpnr_seconds": round(time.time() - t, 1), "report_dir": str(p),
+         "headroom": _headroom_of(p, freq_mhz)}
     net.unlink()          # the netlist stays in d; the placement folder keeps its own outputs
     result.write_text(json.dumps(r, indent=1) + "\n")
     if log:
@@ -319,7 +385,9 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
 
     Keys: ``luts``, ``ffs``, ``brams``, ``dsps``, ``fmax_mhz`` of the best placement (its
     ``seed``), plus the device's totals and percentages, the tool run times, where the reports
-    are, and ``placements``: each seed's Fmax, run time and report folder. The netlist is kept
+    are, ``headroom`` (the best placement's :func:`headroom`: how many timing endpoints are too
+    slow for 90, 95 and 100 MHz), and ``placements``: each seed's Fmax, run time, headroom and
+    report folder. The netlist is kept
     per top, geometry and tool versions (``build/synth/TOP-DEVICE-HASH``) and each placement in a
     folder of its own inside it, so a rerun, or more seeds, repeat neither Yosys nor a placement
     already made.
@@ -402,8 +470,9 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         "report_dir": best["report_dir"],
         "netlist_dir": str(d),
         "tools": tools,        # the figures follow them (pyproject.toml pins them)
+        "headroom": best.get("headroom"),
         "placements": [{k: r[k] for k in ("seed", "fmax_mhz", "nextpnr_seconds", "cached",
-                                          "report_dir", "error") if k in r}
+                                          "report_dir", "headroom", "error") if k in r}
                        for r in placements],
     }
     res["luts_pct"] = round(100 * res["luts"] / luts_total, 2)

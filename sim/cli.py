@@ -354,6 +354,11 @@ def cmd_synth(args):
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
           f"{r['brams']} BRAMs ({r['brams_pct']}%), {r['dsps']} DSPs, "
           f"Fmax {r['fmax_mhz']} MHz (seed {r['seed']})")
+    h = r.get("headroom")
+    if h:
+        short = ", ".join(f"{f} MHz {lo}-{hi}" for f, (lo, hi) in h["short_of"].items())
+        print(f"timing endpoints too slow (of {h['endpoints'][0]}-{h['endpoints'][1]}; nextpnr's "
+              f"slack histogram of this routing, bins of {h['bin_ps']} ps): {short}")
     cached = " (netlist cached)" if r["yosys_cached"] else ""
     print(f"yosys {r['yosys_seconds']} s{cached}, nextpnr {r['nextpnr_seconds']} s; reports in "
           f"{r['report_dir']}")

@@ -13,6 +13,20 @@ from hw.toolchain import ToolError
 FMAX = {1: 61.0, 2: 73.5, 3: 66.6, 4: 73.5, 5: None}
 
 
+#: A log's end as nextpnr writes it (slacks in ps); ``slow`` is the first bin's bar.
+HISTOGRAM = """Info: Critical path report for clock 'clk' (posedge -> posedge):
+Info: Slack histogram:
+Info:  legend: * represents 10 endpoint(s)
+Info:          + represents [1,10) endpoint(s)
+Info: [ -2000,      0) |{slow}
+Info: [     0,   2000) |*+
+Info: [  2000,   4000) |***
+Info: [  4000,   6000) |+
+
+Info: Program finished normally.
+"""
+
+
 class _Tools:
     """Stands in for ``run_tool``: Yosys writes a netlist, nextpnr a report whose Fmax is
     ``FMAX[seed]``; every call is recorded."""
@@ -39,6 +53,8 @@ class _Tools:
                                 f"{cwd}/nextpnr.log):\nInfo: Running router2...\nERROR: Failed "
                                 "to route arc 0.0 of net 'clk'.\n0 warnings, 1 error")
             fmax = FMAX[seed]
+            # nextpnr's log ends with its slack histogram; seed 2's has more slow endpoints
+            (cwd / "nextpnr.log").write_text(HISTOGRAM.format(slow="***" if seed == 2 else "*"))
             clocks = {} if fmax is None else {"clk": {"achieved": fmax, "constraint": 75.0}}
             (cwd / "report.json").write_text(json.dumps({
                 "utilization": {"TRELLIS_COMB": {"used": 100}, "TRELLIS_FF": {"used": 50},
@@ -155,3 +171,48 @@ def test_timing_driven_ripup_when_asked_and_kept_apart(tmp_path, tools):
     tools.calls.clear()
     _run(tmp_path, [2])
     assert tools.calls == []          # the plain placement is still there
+
+
+def test_the_slack_histogram_is_read_with_its_bounds():
+    """nextpnr draws floor(count * width / peak) stars of peak / width endpoints (its legend
+    rounds that down) and a '+' for a remainder: each bin is a range of counts."""
+    log = "Info: Slack histogram:\nInfo: old one\n" + HISTOGRAM.format(slow="**") + \
+        HISTOGRAM.format(slow="**").replace("|***", "|***+")
+    bins = synth.slack_histogram(log)       # the last histogram of the log
+    assert bins == [(-2000, 0, 20, 22), (0, 2000, 11, 21), (2000, 4000, 31, 43),
+                    (4000, 6000, 1, 10)]
+    assert synth.slack_histogram("Info: Program finished normally.\n") == []
+    # placed at 50 MHz (20 ns), 62.5 MHz (16 ns) needs 4 ns of slack: three bins lack it
+    assert synth.endpoints_short(bins, 62.5, 50) == (62, 86)
+    # 3 ns: the third bin straddles it and counts only in the maximum
+    assert synth.endpoints_short(bins, 1e6 / 17000, 50) == (31, 86)
+    assert synth.endpoints_short(bins, 50, 50) == (20, 22)    # slacks below 0 already fail
+    h = synth.headroom(log, 80)
+    assert h["endpoints"] == [63, 96] and h["bin_ps"] == 2000
+    # at 80 MHz (12.5 ns): 90 MHz needs 1.39 ns, 100 MHz 2.5 ns
+    assert h["short_of"] == {"90": [20, 43], "95": [20, 43], "100": [31, 86]}
+    assert synth.headroom("no histogram", 80) is None
+
+
+def test_the_best_placements_headroom_is_reported(tmp_path, tools):
+    r = _run(tmp_path, [1, 2, 3])
+    assert r["seed"] == 2
+    # the stand-in's seed 2 has 30 endpoints in its slowest bin, the others 10; at 75 MHz
+    # (13.33 ns), 90 MHz (11.11 ns) needs 2.22 ns: two bins short, the third maybe
+    assert r["headroom"]["short_of"]["90"] == [41, 87]
+    assert [p["headroom"]["short_of"]["90"][0] for p in r["placements"]] == [21, 41, 21]
+    # a cached placement made before the figure was kept gets it from its log
+    res = tmp_path / "pnr-75mhz-router2-seed2" / "result.json"
+    old = json.loads(res.read_text())
+    del old["headroom"]
+    res.write_text(json.dumps(old))
+    assert _run(tmp_path, [2])["headroom"] == r["headroom"]
+
+
+def test_synth_prints_the_headroom(tmp_path, tools, monkeypatch, capsys):
+    from sim.cli import main
+    monkeypatch.setattr(synth, "BUILD", tmp_path)
+    assert main(["synth", "--top", "top", "--freq", "75", "--seeds", "1,2"]) == 0
+    out = capsys.readouterr().out
+    assert ("timing endpoints too slow (of 72-97; nextpnr's slack histogram of this routing, "
+            "bins of 2000 ps): 90 MHz 41-87, 95 MHz 41-87, 100 MHz 41-87") in out
