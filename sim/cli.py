@@ -359,6 +359,11 @@ def cmd_synth(args):
         short = ", ".join(f"{f} MHz {lo}-{hi}" for f, (lo, hi) in h["short_of"].items())
         print(f"timing endpoints too slow (of {h['endpoints'][0]}-{h['endpoints'][1]}; nextpnr's "
               f"slack histogram of this routing, bins of {h['bin_ps']} ps): {short}")
+    for f, slow in (r.get("slow") or {}).items():
+        stages = ", ".join(f"{k} {n}" for k, n, _ in slow["by_stage"][:6])
+        worst = ", ".join(f"{k} {n} ({w} ns)" for k, n, w in slow["by_signal"][:4])
+        print(f"  over {1e3 / float(f):.2f} ns ({f} MHz): {slow['endpoints']} endpoints, by "
+              f"stage {stages or '-'}; most: {worst or '-'}")
     cached = " (netlist cached)" if r["yosys_cached"] else ""
     print(f"yosys {r['yosys_seconds']} s{cached}, nextpnr {r['nextpnr_seconds']} s; reports in "
           f"{r['report_dir']}")

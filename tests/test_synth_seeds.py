@@ -27,6 +27,30 @@ Info: Program finished normally.
 """
 
 
+CLK = "posedge $glbnet$clk$TRELLIS_IO_IN"
+
+
+def _net(cells, event=CLK, port="DI", sink_event=CLK):
+    """One net of nextpnr's ``detailed_net_timings``: ``cells`` {sink cell: worst arrival}."""
+    return {"driver": "lut", "port": "F", "event": event, "net": "n", "sources": [],
+            "endpoints": [{"cell": c, "port": port, "event": sink_event, "delay": [1.0, a]}
+                          for c, a in cells.items()]}
+
+
+def NETS(seed):          # noqa: N802 - a table's name
+    """The stand-in's detailed report: seed 2's PCNN store register is slower."""
+    q = 10.6 if seed == 2 else 9.0
+    return [
+        _net({f"top.core.detect.pcnn.store.q0_TRELLIS_FF_Q_{i}": q for i in range(3)}),
+        _net({"top.core.detect.pcnn.store.q0_TRELLIS_FF_Q_1": 11.4}, port="CE"),
+        _net({"top.core.parts.sat.ha.mem.0.0": 11.2}, port="WEA"),
+        _net({"top.core.keys.acc_ks_head_TRELLIS_FF_Q_3": 13.0}, port="LSR"),   # not timed
+        _net({"top.core.keys.acc_ks_head_TRELLIS_FF_Q_4": 12.0}, event="<async>"),  # reset
+        _net({"o__payload[3]$tr_io": 15.0}, sink_event="<async>"),              # a pad
+        _net({"o__payload$15.first_TRELLIS_FF_Q": 10.2}),
+    ]
+
+
 class _Tools:
     """Stands in for ``run_tool``: Yosys writes a netlist, nextpnr a report whose Fmax is
     ``FMAX[seed]``; every call is recorded."""
@@ -56,10 +80,11 @@ class _Tools:
             # nextpnr's log ends with its slack histogram; seed 2's has more slow endpoints
             (cwd / "nextpnr.log").write_text(HISTOGRAM.format(slow="***" if seed == 2 else "*"))
             clocks = {} if fmax is None else {"clk": {"achieved": fmax, "constraint": 75.0}}
+            self.detailed = "--detailed-timing-report" in cmd
             (cwd / "report.json").write_text(json.dumps({
                 "utilization": {"TRELLIS_COMB": {"used": 100}, "TRELLIS_FF": {"used": 50},
                                 "DP16KD": {"used": 3}, "MULT18X18D": {"used": 1}},
-                "fmax": clocks}))
+                "fmax": clocks, "detailed_net_timings": NETS(seed)}))
         return ""
 
 
@@ -216,3 +241,47 @@ def test_synth_prints_the_headroom(tmp_path, tools, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert ("timing endpoints too slow (of 72-97; nextpnr's slack histogram of this routing, "
             "bins of 2000 ps): 90 MHz 41-87, 95 MHz 41-87, 100 MHz 41-87") in out
+    assert ("  over 10.00 ns (100 MHz): 6 endpoints, by stage detect.pcnn 4, (shell) 1, "
+            "parts.sat 1; most: detect.pcnn.store.q0 4 (11.4 ns), o__payload$N.first 1 "
+            "(10.2 ns), parts.sat.ha 1 (11.2 ns)") in out
+
+
+def test_endpoint_names_are_amaranths_signals():
+    assert synth._endpoint_names("top.core.detect.pcnn.nrn0.cl4_TRELLIS_FF_Q_3") == (
+        "detect.pcnn", "detect.pcnn.nrn0.cl4")
+    assert synth._endpoint_names("top.core.detect.diff.lp1.mem.0.0") == (
+        "detect.diff", "detect.diff.lp1")
+    assert synth._endpoint_names("top.core.keys.$signal$25_TRELLIS_FF_Q_1") == (
+        "keys", "keys.$signal$N")
+    assert synth._endpoint_names("top.core.parts.gbase_TRELLIS_FF_Q_9") == ("parts",
+                                                                          "parts.gbase")
+    assert synth._endpoint_names("o__payload$15.first_TRELLIS_FF_Q") == (
+        "(shell)", "o__payload$N.first")
+
+
+def test_slow_endpoints_rank_the_stages_by_clocked_endpoints():
+    report = {"detailed_net_timings": NETS(2)}
+    arr = synth.endpoint_arrivals(report)
+    # the reset pin's paths, a pad's and an LSR are not the clock's; each endpoint its worst
+    assert set(arr) == {(f"top.core.detect.pcnn.store.q0_TRELLIS_FF_Q_{i}", "DI")
+                        for i in range(3)} | {
+        ("top.core.detect.pcnn.store.q0_TRELLIS_FF_Q_1", "CE"),
+        ("top.core.parts.sat.ha.mem.0.0", "WEA"), ("o__payload$15.first_TRELLIS_FF_Q", "DI")}
+    assert arr[("top.core.detect.pcnn.store.q0_TRELLIS_FF_Q_0", "DI")] == 10.6
+    slow = synth.slow_endpoints(report, (90, 100))
+    assert slow["90"] == {"endpoints": 2, "by_stage": [["detect.pcnn", 1, 11.4],
+                                                       ["parts.sat", 1, 11.2]],
+                          "by_signal": [["detect.pcnn.store.q0", 1, 11.4],
+                                        ["parts.sat.ha", 1, 11.2]]}
+    assert slow["100"]["endpoints"] == 6
+    assert slow["100"]["by_stage"] == [["detect.pcnn", 4, 11.4], ["(shell)", 1, 10.2],
+                                       ["parts.sat", 1, 11.2]]
+    assert synth.slow_endpoints({"fmax": {}}) is None       # a report without the detail
+
+
+def test_the_best_placements_slow_stages_are_reported(tmp_path, tools):
+    r = _run(tmp_path, [1, 2, 3])
+    assert tools.detailed                   # nextpnr was asked for the per-net timings
+    assert r["seed"] == 2 and r["slow"]["100"]["by_signal"][0] == ["detect.pcnn.store.q0", 4,
+                                                                   11.4]
+    assert "slow" not in r["placements"][0]
