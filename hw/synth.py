@@ -402,10 +402,10 @@ def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, lo
     result = p / "result.json"
     if result.exists():
         r = json.loads(result.read_text())
-        if "headroom" not in r:             # a placement made before the figure was kept
-            r["headroom"] = _headroom_of(p, freq_mhz)
-        if "slow" not in r:
-            r["slow"] = _slow_of(p)
+        if "headroom" not in r or "slow" not in r:  # made before the figures were kept: once
+            r.setdefault("headroom", _headroom_of(p, freq_mhz))
+            r.setdefault("slow", _slow_of(p))
+            result.write_text(json.dumps(r, indent=1) + "\n")
         if log:
             log(f"nextpnr-ecp5: seed {seed}: {r['fmax_mhz']} MHz (cached, {p})")
         return {**r, "cached": True}
@@ -427,9 +427,10 @@ def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, lo
               "--seed", str(seed), "--router", router, "--timing-allow-fail",
               *(["--tmg-ripup"] if tmg_ripup else [])],
              cwd=p, log=p / "nextpnr.log", what=f"nextpnr-ecp5 (seed {seed})", timeout=timeout)
-    r = {**report_figures(json.loads((p / "report.json").read_text())),
+    report = json.loads((p / "report.json").read_text())     # 12 MB for the chip: read once
+    r = {**report_figures(report),
          "seed": seed, "nextpnr_seconds": round(time.time() - t, 1), "report_dir": str(p),
-         "headroom": _headroom_of(p, freq_mhz), "slow": _slow_of(p)}
+         "headroom": _headroom_of(p, freq_mhz), "slow": slow_endpoints(report)}
     net.unlink()          # the netlist stays in d; the placement folder keeps its own outputs
     result.write_text(json.dumps(r, indent=1) + "\n")
     if log:

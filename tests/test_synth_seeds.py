@@ -232,6 +232,7 @@ def test_the_best_placements_headroom_is_reported(tmp_path, tools):
     del old["headroom"]
     res.write_text(json.dumps(old))
     assert _run(tmp_path, [2])["headroom"] == r["headroom"]
+    assert json.loads(res.read_text())["headroom"] == r["headroom"]     # kept from then on
 
 
 def test_synth_prints_the_headroom(tmp_path, tools, monkeypatch, capsys):
