@@ -730,10 +730,15 @@ class PcnnEngine(wiring.Component):
         with m.If(adv & out_valid):
             m.d.sync += ca.eq(step_addr(ca))
 
-        with m.If(in_frame):
-            m.d.sync += cycles.eq(cycles + 1)
-            with m.If(stalled):
-                m.d.sync += stalls.eq(stalls + 1)
+        # The counters take their increments a cycle late, from registers (`inc`, `sinc`), and
+        # restart a cycle after the frame's end (`restart`), so that neither the input's
+        # handshake nor the frame-done decision reaches their 64 flip-flops (docs/chip.md 6:
+        # they were among the slowest endpoints). The summary adds the increment still in
+        # flight; the one in flight at the restart belongs to the frame that ended.
+        inc, sinc, restart = Signal(), Signal(), Signal()
+        m.d.sync += [inc.eq(in_frame), sinc.eq(in_frame & stalled), restart.eq(0),
+                     cycles.eq(Mux(restart, 0, cycles + inc)),
+                     stalls.eq(Mux(restart, 0, stalls + sinc))]
 
         def start_sweep(forward):
             first_addr = Mux(forward, 0, Pg - 1)
@@ -850,10 +855,10 @@ class PcnnEngine(wiring.Component):
                             fsum.short.eq(short),
                             fsum.long.eq(long_),
                             fsum.dropped.eq(dropped),
-                            fsum.cycles.eq(cycles + 1),
-                            fsum.stalls.eq(stalls),
+                            fsum.cycles.eq(cycles + inc + 1),
+                            fsum.stalls.eq(stalls + sinc),
                             started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
-                            cycles.eq(0), stalls.eq(0), sweeps.eq(0), labels_valid.eq(1),
+                            restart.eq(1), sweeps.eq(0), labels_valid.eq(1),
                             lane.eq(0), apos.eq(0), a_more.eq(1), a_final.eq(P == 1),
                             pq_valid.eq(0),
                         ]
