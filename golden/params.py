@@ -118,16 +118,28 @@ class PcnnParams:
 DEFAULT = PcnnParams()
 
 
+NEURON_STAGES = 6
+"""Pipeline stages of the PCNN engine's neuron datapath (``hw.pcnn.Neuron.LATENCY``; 5 until
+session 36). The engine's lag and its narrowest frame follow from it."""
+
+
+def min_width(lanes):
+    """The narrowest frame the PCNN engine takes with ``lanes`` lanes: the groups between its
+    window and its last stage (the neuron's stages, the lane composition, the link tests'
+    preparation) and two more must fit in a row (``hw.pcnn.PcnnEngine.width_problem``)."""
+    compose = max(1, (lanes - 1).bit_length())
+    return lanes * (NEURON_STAGES + compose + 1 + 2)
+
+
 def default_lanes(width):
     """The lane count the commands use when none is given: 4 where the engine can take it (a
-    width that is a multiple of 4 and at least 40), else 2 (at least 18 and even), else 1. Four
-    lanes take the PCNN engine, the whole chip's slowest stage, from about 5.8 to 4.0 cycles
-    per pixel at full size (docs/chip.md 6). ``DEFAULT`` itself keeps 2 (the lane count of
-    every small-frame test and of the engine's own synthesis figure)."""
-    if width >= 40 and width % 4 == 0:
-        return 4
-    if width >= 18 and width % 2 == 0:
-        return 2
+    width that is a multiple of 4 and at least ``min_width(4)``, 44), else 2 (even and at least
+    20), else 1. Four lanes take the PCNN engine, the whole chip's slowest stage, from about 5.8
+    to 4.0 cycles per pixel at full size (docs/chip.md 6). ``DEFAULT`` itself keeps 2 (the lane
+    count of every small-frame test and of the engine's own synthesis figure)."""
+    for lanes in (4, 2):
+        if width >= min_width(lanes) and width % lanes == 0:
+            return lanes
     return 1
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .params import DEFAULT
+from .params import DEFAULT, NEURON_STAGES
 
 __all__ = [
     "FrameError", "check_depth", "stimulus", "first_times", "literal", "relax", "segments",
@@ -315,11 +315,11 @@ def relax(s, params=DEFAULT):
 
 def pipeline_lag(params=DEFAULT):
     """How many pixel groups (``lanes`` pixels each) the engine's last stage runs behind its fetch:
-    3 cycles of frame-store read latency, a row plus one group of window, the neuron's 5 stages,
+    3 cycles of frame-store read latency, a row plus one group of window, the neuron's 6 stages,
     the lane-composition stages (``ceil(log2 lanes)``, at least 1) and one to prepare the link
     tests."""
     compose = max(1, (params.lanes - 1).bit_length())
-    return params.width // params.lanes + 1 + 3 + 5 + compose + 1
+    return params.width // params.lanes + 1 + 3 + NEURON_STAGES + compose + 1
 
 
 def sweep_cycles(params=DEFAULT, *, ingest=False):

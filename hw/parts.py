@@ -561,6 +561,20 @@ class Parts(wiring.Component):
         m.d.comb += stalled.eq(((state == BUILD) & ~self.i.valid) | frozen
                                | (all_done & (fifo.level != 0)))
         pipe_busy = Cat(*[st[0] for st in pipe]).any()
+        # The scale bucket and the table bases, computed ahead in registers that follow their
+        # inputs every cycle: the ROI count and box are final from DRAIN on, and the quotient's
+        # bits from 2 up before the last two DIV steps, so BASE takes final values, and no path
+        # runs from the count through a multiplier into the bases in one cycle (the chip's
+        # slowest path as placed at 84.41 MHz, docs/chip.md 6).
+        count_zero = Signal()
+        k_pre = Signal(range(SCALES))
+        g_pre = Signal.like(gbase)
+        t_pre = Signal.like(tbase)
+        yw_pre = Signal(range(P))
+        sa_pre = Signal.like(sa)
+        m.d.sync += [count_zero.eq(count == 0), k_pre.eq(Mux(count_zero, 0, quo >> 2)),
+                     g_pre.eq(k_pre * NB), t_pre.eq(k_pre * L),
+                     yw_pre.eq(ymin * W), sa_pre.eq(yw_pre + xmin)]
         with m.Switch(state):
             with m.Case(BUILD):
                 with m.If(fire & ~busy):
@@ -580,11 +594,10 @@ class Parts(wiring.Component):
                 with m.If(dstep == 0):
                     m.d.sync += state.eq(BASE)
             with m.Case(BASE):
-                k = Mux(count == 0, 0, quo >> 2)
-                m.d.sync += [bucket.eq(k), gbase.eq(k * NB), tbase.eq(k * L),
-                             sx.eq(xmin), sy.eq(Mux(count == 0, ymax + 1, ymin)),
-                             scan_done.eq(count == 0),
-                             sa.eq(ymin * W + xmin), rv.eq(0), r2v.eq(0), qv.eq(0),
+                m.d.sync += [bucket.eq(k_pre), gbase.eq(g_pre), tbase.eq(t_pre),
+                             sx.eq(xmin), sy.eq(Mux(count_zero, ymax + 1, ymin)),
+                             scan_done.eq(count_zero),
+                             sa.eq(sa_pre), rv.eq(0), r2v.eq(0), qv.eq(0),
                              state.eq(SCAN)]
             with m.Case(SCAN):
                 with m.If(all_done & (fifo.level == 0)):

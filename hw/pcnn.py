@@ -16,7 +16,7 @@ from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
-from golden.params import DEFAULT, PcnnParams
+from golden.params import DEFAULT, NEURON_STAGES, PcnnParams
 from golden.pcnn import first_times, pipeline_lag
 
 from .layouts import (
@@ -49,7 +49,7 @@ def stimulus_of(depth, params):
 
 
 class Neuron(wiring.Component):
-    """One neuron's update datapath up to its left neighbour, pipelined (5 stages).
+    """One neuron's update datapath up to its left neighbour, pipelined (6 stages).
 
     From a centre's 3x3 window it reduces everything but the left neighbour, as ``golden.pcnn``
     defines the update::
@@ -82,11 +82,11 @@ class Neuron(wiring.Component):
     present : In(8)
         Which neighbours lie inside the frame.
     out_valid, out_centre, h, t1, b, sim_left : Out
-        Five enabled cycles later: the centre's valid bit and old word, ``h``, ``t1``, ``b`` and
+        Six enabled cycles later: the centre's valid bit and old word, ``h``, ``t1``, ``b`` and
         whether the left neighbour is similar.
     """
 
-    LATENCY = 5
+    LATENCY = NEURON_STAGES
 
     def __init__(self, params: PcnnParams = DEFAULT):
         self._params = check_params(self, params)
@@ -135,36 +135,43 @@ class Neuron(wiring.Component):
                 out.append(stage(f"{name}{len(values) - 1}", width, values[-1]))
             return out
 
-        # Stage 1: similarity and link tests, masked candidates for the seven neighbours.
+        # Stage 1: the similarity tests and the firing-time comparisons, registered with the
+        # neighbours' words; stage 2: the masked candidates for the seven neighbours. (One
+        # stage until session 36: its registers were the engine's slowest endpoints.)
         c = self.centre
-        fired = c.t != never
         sim = []
         for j in range(8):
             s_j = self.nb[j].s
             diff = Mux(c.s > s_j, c.s - s_j, s_j - c.s)
             sim.append(self.present[j] & (c.s != 0) & (s_j != 0) & (diff <= p.tau))
         m.d.comb += [ramp_rd.addr.eq(c.s), ramp_rd.en.eq(self.en)]
+        c1 = stage("c1", word, c)
+        fired1 = stage("fired1", 1, c.t != never)
         ct, cl = [], []
         for j in (0, 1, 2, 4, 5, 6, 7):
             nbj = self.nb[j]
-            ct.append(stage(f"ct{j}", tb, Mux(sim[j], nbj.t, never)))
-            cl.append(stage(f"cl{j}", lb, Mux(sim[j] & fired & (nbj.t == c.t), nbj.lab, lmax)))
-        c2 = stage("c2", word, c)
+            sim1 = stage(f"sim1_{j}", 1, sim[j])
+            same1 = stage(f"same1_{j}", 1, nbj.t == c.t)
+            t1j = stage(f"nt1_{j}", tb, nbj.t)
+            l1j = stage(f"nl1_{j}", lb, nbj.lab)
+            ct.append(stage(f"ct{j}", tb, Mux(sim1, t1j, never)))
+            cl.append(stage(f"cl{j}", lb, Mux(sim1 & fired1 & same1, l1j, lmax)))
+        c2 = stage("c2", word, c1)
 
-        # Stages 2-4: the minima; stage 5: h.
+        # Stages 3-5: the minima; stage 6: h.
         ramp2 = stage("ramp2", ramp_layout(p), ramp_rd.data)
         ct, cl = halve(ct, tb, "t2_"), halve(cl + [c2.lab], lb, "l2_")
         ct, cl = halve(ct, tb, "t3_"), halve(cl, lb, "l3_")
         (m7,), (b4,) = halve(ct, tb, "t4_"), halve(cl, lb, "l4_")
-        ramp4 = carry("ramp", ramp_layout(p), ramp2, 2)
+        ramp4 = carry("ramp", ramp_layout(p), ramp2, 3)
         up = Mux(ramp4.t1 > m7, ramp4.t1, m7)
         m.d.comb += [
             self.h.eq(stage("h5", tb, Mux(ramp4.t0 < up, ramp4.t0, up))),
             self.t1.eq(stage("t1_5", tb, ramp4.t1)),
             self.b.eq(stage("b5", lb, b4)),
-            self.out_valid.eq(carry("v", 1, self.valid, 5)),
-            self.out_centre.eq(carry("c", word, c2, 4)),
-            self.sim_left.eq(carry("sim_left", 1, sim[3], 5)),
+            self.out_valid.eq(carry("v", 1, self.valid, self.LATENCY)),
+            self.out_centre.eq(carry("c", word, c2, self.LATENCY - 2)),
+            self.sim_left.eq(carry("sim_left", 1, sim[3], self.LATENCY)),
         ]
         return m
 

@@ -994,7 +994,7 @@ def _geometry(p):
     p.add_argument("--height", type=int, default=None, help="frame height (default 144)")
     p.add_argument("--lanes", type=int, default=None, choices=(1, 2, 4),
                    help="pixels the engine updates per clock (default 4 where the width is a "
-                   "multiple of 4 and at least 40, as at 176x144; else 2)")
+                   "multiple of 4 and at least 44, as at 176x144; else 2)")
 
 
 def build_parser():

@@ -512,7 +512,7 @@ def test_clip_of_the_wrong_size(tmp_path, capsys):
 
 
 def test_verilog(tmp_path):
-    assert main(["verilog", "--out", str(tmp_path), "--top", "pcnn", "--width", "18",
+    assert main(["verilog", "--out", str(tmp_path), "--top", "pcnn", "--width", "20",
                  "--height", "9"]) == 0
     assert "module pcnn(" in (tmp_path / "pcnn.v").read_text()
 

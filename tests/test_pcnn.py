@@ -10,7 +10,7 @@ from golden import pcnn
 from golden.params import DEFAULT, PcnnParams
 from hw.pcnn import PcnnEngine
 
-SMALL = PcnnParams(width=18, height=9)
+SMALL = PcnnParams(width=20, height=9)
 
 
 # ---------------------------------------------------------------- golden: building blocks
@@ -181,7 +181,7 @@ def test_spiral_needs_many_sweeps():
 
 def test_frame_cycles():
     p = SMALL
-    lag = p.width // 2 + 11
+    lag = p.width // 2 + 12
     assert pcnn.pipeline_lag(p) == lag
     ingest = p.pixels + lag + 1 + 2     # the one-group queue, then settle and decide
     sweep = p.pixels // 2 + lag + 2
@@ -261,7 +261,7 @@ def test_engine_random_frames_back_to_back(stalls):
     _check(out, frames, p, stalls)
 
 
-@pytest.mark.parametrize("shape", [(3, 18), (4, 20), (5, 18)])
+@pytest.mark.parametrize("shape", [(3, 20), (4, 22), (5, 20)])
 def test_engine_minimum_frames(shape):
     h, w = shape
     p = PcnnParams(width=w, height=h)
@@ -271,7 +271,7 @@ def test_engine_minimum_frames(shape):
     _check(out, frames, p, "both")
 
 
-@pytest.mark.parametrize("lanes, width", [(1, 9), (4, 40)])
+@pytest.mark.parametrize("lanes, width", [(1, 10), (4, 44)])
 def test_engine_other_lane_counts(lanes, width):
     """One and four pixels per clock: the same results, their own cycle counts."""
     p = PcnnParams(width=width, height=7, lanes=lanes)
@@ -298,8 +298,8 @@ def test_engine_capture_waits_for_the_linking_threshold():
 
 
 def test_engine_max_sweeps_flag():
-    p = DEFAULT.replace(width=18, height=9, max_sweeps=3)
-    d = spiral_frame(9, 18, p)
+    p = DEFAULT.replace(width=20, height=9, max_sweeps=3)
+    d = spiral_frame(9, 20, p)
     ref = pcnn.ref_pcnn(d, p)
     assert not ref.converged
     out = rtl_pcnn(p, [d])
@@ -319,7 +319,7 @@ def test_engine_parameters_reach_the_hardware():
 def test_engine_recovers_from_bad_framing():
     """Short, long, and interrupted frames are flagged as golden's split_stream says, and the
     frames after them come out right."""
-    p = PcnnParams(width=18, height=3)
+    p = PcnnParams(width=20, height=3)
     rng = np.random.default_rng(2)
     good = random_frames(rng, 5, p.height, p.width)
     d0, f0, l0 = beats_of(good)
@@ -350,8 +350,8 @@ def test_engine_recovers_from_bad_framing():
 def test_engine_rejects_bad_parameters():
     with pytest.raises(TypeError):
         PcnnEngine({"width": 5})
-    with pytest.raises(ValueError, match="multiple of 2 and at least 18"):
-        PcnnEngine(PcnnParams(width=16, height=3))
+    with pytest.raises(ValueError, match="multiple of 2 and at least 20"):
+        PcnnEngine(PcnnParams(width=18, height=3))
     with pytest.raises(ValueError, match="multiple of 4"):
         PcnnEngine(PcnnParams(width=42, height=3, lanes=4))
     with pytest.raises(ValueError, match="lanes must be"):
@@ -365,11 +365,11 @@ def test_engine_rejects_bad_parameters():
 def test_stimulus_in_hardware_equals_golden():
     """Every depth bucket edge goes through the engine's conversion (via the firing times of an
     isolated pixel) as golden's ``stimulus`` says."""
-    p = PcnnParams(width=18, height=3, delta=1, n_iter=63, theta0=255, beta=0, tau=0)
+    p = PcnnParams(width=20, height=3, delta=1, n_iter=63, theta0=255, beta=0, tau=0)
     depths = [0, 1, p.near_mm, p.near_mm + 31, p.near_mm + 32, 2047, 2048, 9000, 65535]
     frames = []
     for v in depths:
-        d = np.zeros((3, 18), dtype=np.uint16)
+        d = np.zeros((3, 20), dtype=np.uint16)
         d[1, 1] = v
         frames.append(d)
     out = rtl_pcnn(p, frames)

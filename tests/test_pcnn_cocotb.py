@@ -69,7 +69,7 @@ def run_cocotb(sim, top, bench, params, testcase=None, dp=DETECT_DEFAULT, bench_
 
 @pytest.mark.parametrize("sim", SIMS)
 def test_pcnn_runner(sim):
-    run_cocotb(sim, "pcnn", "cocotb_pcnn", DEFAULT.replace(width=18, height=9))
+    run_cocotb(sim, "pcnn", "cocotb_pcnn", DEFAULT.replace(width=20, height=9))
 
 
 @pytest.mark.slow

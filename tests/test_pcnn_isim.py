@@ -13,7 +13,7 @@ pytestmark = pytest.mark.skipif(not have_icarus(), reason="Icarus Verilog is not
 
 @pytest.mark.parametrize("stalls", [(0.0, 0.0), (0.3, 0.4)])
 def test_icarus_host_is_bit_exact(stalls):
-    p = DEFAULT.replace(width=18, height=9)
+    p = DEFAULT.replace(width=20, height=9)
     frames = random_frames(np.random.default_rng(12), 6, p.height, p.width) + [
         edge_frames(p.height, p.width, p)[k] for k in ("spiral", "checkerboard", "one_valid")]
     rep = Host("icarus", p, log=None).run(frames, in_gap=stalls[0], out_stall=stalls[1], seed=3)
@@ -22,7 +22,7 @@ def test_icarus_host_is_bit_exact(stalls):
 
 
 def test_icarus_host_counts_a_mismatch():
-    p = DEFAULT.replace(width=18, height=9)
+    p = DEFAULT.replace(width=20, height=9)
     host = Host("icarus", p, log=None)
     frames = random_frames(np.random.default_rng(2), 2, p.height, p.width)
     host.params = p.replace(tau=0)    # golden now disagrees with the built hardware
@@ -30,7 +30,7 @@ def test_icarus_host_counts_a_mismatch():
 
 
 def test_icarus_waves(tmp_path):
-    p = DEFAULT.replace(width=18, height=9)
+    p = DEFAULT.replace(width=20, height=9)
     vcd = tmp_path / "w.vcd"
-    Host("icarus", p, log=None).run(random_frames(np.random.default_rng(1), 1, 9, 18), waves=vcd)
+    Host("icarus", p, log=None).run(random_frames(np.random.default_rng(1), 1, 9, 20), waves=vcd)
     assert vcd.stat().st_size > 1000

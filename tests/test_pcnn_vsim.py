@@ -23,7 +23,7 @@ def _check(frames, hw, p):
 
 @pytest.mark.parametrize("stalls", [(0, 0, 0), (0.3, 0.4, 0.6)])
 def test_many_small_frames(stalls):
-    p = DEFAULT.replace(width=18, height=11)
+    p = DEFAULT.replace(width=20, height=11)
     rng = np.random.default_rng(21)
     frames = random_frames(rng, 150, p.height, p.width) + list(
         edge_frames(p.height, p.width, p).values())
@@ -66,7 +66,7 @@ def test_full_size_stand_in_cycles_are_deterministic():
 
 def test_host_counts_a_mismatch():
     """The host's diff is real: a golden model that disagrees produces mismatches."""
-    p = DEFAULT.replace(width=18, height=11)
+    p = DEFAULT.replace(width=20, height=11)
     host = Host("verilator", p, log=None)
     frames = random_frames(np.random.default_rng(1), 2, p.height, p.width)
     rep = host.run(frames)

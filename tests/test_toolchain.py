@@ -69,7 +69,7 @@ def test_a_build_stopped_midway_leaves_no_model(tmp_path, monkeypatch, backend):
 
     monkeypatch.setattr(mod, "BUILD", tmp_path)
     monkeypatch.setattr(mod, "run_tool", stopped)
-    params = DEFAULT.replace(width=18, height=6)
+    params = DEFAULT.replace(width=20, height=6)
     for attempt in (1, 2):
         with pytest.raises(ToolError):
             cls("pcnn", params, log=None)
@@ -131,12 +131,12 @@ def test_a_finished_verilator_build_keeps_only_what_runs(tmp_path, monkeypatch):
     from golden.params import DEFAULT
     from sim.host import Host
     monkeypatch.setattr(hw.vsim, "BUILD", tmp_path)
-    params = DEFAULT.replace(width=18, height=6)
+    params = DEFAULT.replace(width=20, height=6)
     c = Host("verilator", params, top="pcnn", log=None)
     obj = c.backend.exe.parent
     left = sorted(p.name for pattern in hw.vsim.PRUNED for p in obj.glob(pattern))
     assert left == []
     assert sum(f.stat().st_size for f in obj.iterdir()) < 30e6
     rng = np.random.default_rng(5)
-    frames = rng.integers(0, 4096, size=(2, 6, 18)).astype(np.uint16)
+    frames = rng.integers(0, 4096, size=(2, 6, 20)).astype(np.uint16)
     assert c.run(frames).mismatches == 0

@@ -9,7 +9,7 @@ from hw.tops import TOPS, make_top, verilog_of
 
 @pytest.mark.parametrize("name", list(TOPS))
 def test_top_converts(name):
-    v = verilog_of(name, DEFAULT.replace(width=18, height=9))
+    v = verilog_of(name, DEFAULT.replace(width=20, height=9))
     assert f"module {name}(" in v
 
 
