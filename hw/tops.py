@@ -100,7 +100,7 @@ TOPS = {
     "parts": _Parts(_parts, "detection + body-part tree (summed-area table, feature bins, "
                     "leaf ROM): depth stream -> (T, segment id, person bit, part, weight) + "
                     "summary"),
-    "neuron": Top(_neuron, "one neuron's update datapath up to its left neighbour (5 stages)",
+    "neuron": Top(_neuron, "one neuron's update datapath up to its left neighbour (6 stages)",
                   streams=False, engine=False),
 }
 
