@@ -565,7 +565,7 @@ class Parts(wiring.Component):
         # inputs every cycle: the ROI count and box are final from DRAIN on, and the quotient's
         # bits from 2 up before the last two DIV steps, so BASE takes final values, and no path
         # runs from the count through a multiplier into the bases in one cycle (the chip's
-        # slowest path as placed at 84.41 MHz, docs/chip.md 6).
+        # slowest path as placed at 84.41 MHz before session 36, docs/chip.md 6).
         count_zero = Signal()
         k_pre = Signal(range(SCALES))
         g_pre = Signal.like(gbase)

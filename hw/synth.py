@@ -56,8 +56,13 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: (``pcnnpose synth --top top --freq 84 --seeds 1 --tmg-ripup``); seed 2 at 84 stopped with a
 #: nextpnr routing error on the clock net (so did seed 12), seeds 9, 14, 17 at 84 gave 82.84,
 #: 82.62, 83.37, seeds 11, 13, 15, 16 at 84 and 3, 4, 7, 8 at 85 diverged or did not finish.
+#: Session 36: the PCNN neuron's stage 1 in two stages, the part stage's bases computed ahead,
+#: the PCNN counters a cycle late (netlist ``top-LFE5U-85F-e3df6df83af76ac6``, 19522 LUTs):
+#: **85.76 MHz**, seed 3 at an 87 MHz target, the figure below (``pcnnpose synth --top top
+#: --freq 87 --seeds 3 --tmg-ripup``); seed 2 at 84 83.89; seeds 1 at 84 and 4 at 87 were
+#: stopped at 16-18 min (docs/chip.md 6).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 100.15, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 84.41}
+                     ("top", 2): 75.82, ("top", 4): 85.76}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
