@@ -19,7 +19,8 @@ from .toolchain import BUILD, ToolError, build_lock, config_hash, run_tool
 
 __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShell",
            "MAX_PORT_BITS", "MEASURED_FMAX_MHZ", "report_figures", "best_placement",
-           "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS", "LUTRAM_DEPTH", "tool_versions"]
+           "memory_inventory", "DP16KD_MODES", "LUTRAM_BITS", "LUTRAM_DEPTH", "tool_versions",
+           "placement_estimate"]
 
 #: Fmax (MHz) of each (top, lanes) at 176x144 on the LFE5U-85F, as last measured with
 #: ``pcnnpose synth --top NAME --lanes N``; the host's report turns cycles per frame into frames
@@ -384,6 +385,32 @@ def _yosys(d, top, log):
     return seconds, False
 
 
+_MAX_FREQ = re.compile(r"Max frequency for clock .*?: ([0-9.]+) MHz")
+
+
+def placement_estimate(log_text):
+    """nextpnr's Fmax estimate after placement, before routing: the first "Max frequency" line
+    of its log (MHz), or None while the placement runs. Routed figures have come out 8-25 MHz
+    above it, and at 84-87 MHz no placement of the chip estimated under 70 MHz has finished
+    routing (docs/chip.md 6)."""
+    hit = _MAX_FREQ.search(log_text)
+    return float(hit.group(1)) if hit else None
+
+
+def _estimate_stop(log_path, min_mhz):
+    """A ``run_tool`` ``stop`` callable: the reason to stop once the placement estimate in
+    ``log_path`` is known and under ``min_mhz``; None before, or when it is not."""
+    def stop():
+        try:
+            est = placement_estimate(Path(log_path).read_text(errors="replace"))
+        except OSError:
+            return None
+        if est is not None and est < min_mhz:
+            return f"placement estimate {est:g} MHz, under --min-estimate {min_mhz:g}"
+        return None
+    return stop
+
+
 def _pnr_dir(d, freq_mhz, router, seed, tmg_ripup):
     """The folder of one placement inside the netlist folder ``d``."""
     tmg = "-tmgripup" if tmg_ripup else ""
@@ -391,7 +418,7 @@ def _pnr_dir(d, freq_mhz, router, seed, tmg_ripup):
 
 
 def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout,
-                     tmg_ripup):
+                     tmg_ripup, min_estimate=None):
     """nextpnr-ecp5 of the netlist in ``d`` at one placement seed, in a folder of its own under
     ``d`` (the netlist linked in: YoWASP's nextpnr cannot read a file through a symlink out of
     its folder). A finished run of the same netlist, target, seed, router and rip-up option is
@@ -399,11 +426,11 @@ def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout
     p = _pnr_dir(d, freq_mhz, router, seed, tmg_ripup)
     with build_lock(p):
         return _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, log,
-                                       timeout, tmg_ripup)
+                                       timeout, tmg_ripup, min_estimate)
 
 
 def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, log, timeout,
-                            tmg_ripup):
+                            tmg_ripup, min_estimate=None):
     result = p / "result.json"
     if result.exists():
         r = json.loads(result.read_text())
@@ -431,7 +458,9 @@ def _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, lo
               "--detailed-timing-report", "--freq", f"{freq_mhz:g}",
               "--seed", str(seed), "--router", router, "--timing-allow-fail",
               *(["--tmg-ripup"] if tmg_ripup else [])],
-             cwd=p, log=p / "nextpnr.log", what=f"nextpnr-ecp5 (seed {seed})", timeout=timeout)
+             cwd=p, log=p / "nextpnr.log", what=f"nextpnr-ecp5 (seed {seed})", timeout=timeout,
+             stop=None if min_estimate is None else _estimate_stop(p / "nextpnr.log",
+                                                                   min_estimate))
     report = json.loads((p / "report.json").read_text())     # 12 MB for the chip: read once
     r = {**report_figures(report),
          "seed": seed, "nextpnr_seconds": round(time.time() - t, 1), "report_dir": str(p),
@@ -455,11 +484,14 @@ def best_placement(placements):
 
 def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, freq_mhz=100,
                seed=1, seeds=None, jobs=1, router="router2", tmg_ripup=TMG_RIPUP,
-               timeout_s=None, out_dir=None, log=print, dp=None, tables=None):
+               timeout_s=None, min_estimate_mhz=None, out_dir=None, log=print, dp=None,
+               tables=None):
     """Run Yosys ``synth_ecp5`` and nextpnr (placement ``seed``, or each of ``seeds`` with up to
     ``jobs`` of them at once; ``router`` one of :data:`ROUTERS`, with nextpnr's timing-driven
     rip-up if ``tmg_ripup`` (:data:`TMG_RIPUP`); each placement stopped after
-    ``timeout_s`` seconds if given); return the figures as a dict.
+    ``timeout_s`` seconds if given, and once placed if its :func:`placement_estimate` is under
+    ``min_estimate_mhz``, so that the time goes to the next seed); return the figures as a
+    dict.
 
     With several seeds, a placement that fails or is stopped (router2 can diverge: its overuse
     rising for ever) is listed with its ``error`` and the others go on; only when none finishes
@@ -487,6 +519,8 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         raise ValueError(f"jobs must be an integer >= 1, not {jobs!r}")
     if timeout_s is not None and not timeout_s > 0:
         raise ValueError(f"timeout_s must be > 0, not {timeout_s!r}")
+    if min_estimate_mhz is not None and not min_estimate_mhz > 0:
+        raise ValueError(f"min_estimate_mhz must be > 0, not {min_estimate_mhz!r}")
     size, package, luts_total, ffs_total, ebr_total, dsp_total = DEVICES[device]
     verilog = _verilog(top, params, dp, tables)
     tools = tool_versions()
@@ -502,7 +536,7 @@ def synthesize(top="pcnn", params: PcnnParams = DEFAULT, device="LFE5U-85F", *, 
         t = time.time()
         try:
             return _place_and_route(d, top, size, package, freq_mhz, s, router, log, timeout_s,
-                                    tmg_ripup)
+                                    tmg_ripup, min_estimate_mhz)
         except ToolError as e:
             if len(seeds) == 1:
                 raise

@@ -339,10 +339,12 @@ def cmd_synth(args):
         raise UsageError(f"--freq must be > 0 MHz, not {args.freq:g}")
     if args.timeout <= 0:
         raise UsageError(f"--timeout must be > 0 minutes, not {args.timeout:g}")
+    if args.min_estimate is not None and args.min_estimate <= 0:
+        raise UsageError(f"--min-estimate must be > 0 MHz, not {args.min_estimate:g}")
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seeds=seeds,
                    jobs=args.jobs, router=args.router,
                    tmg_ripup=TMG_RIPUP if args.tmg_ripup is None else args.tmg_ripup,
-                   timeout_s=60 * args.timeout,
+                   timeout_s=60 * args.timeout, min_estimate_mhz=args.min_estimate,
                    dp=nominal_detect_params(params))
     if len(r["placements"]) > 1:
         figs = ", ".join(f"seed {q['seed']}: " + (f"{q['fmax_mhz']} MHz" if "error" not in q
@@ -1062,6 +1064,11 @@ def build_parser():
                    help="stop a placement after this many minutes (default 90: router2 can "
                    "diverge and route for ever; the chip's placements that route take 10-13 "
                    "min here); with --seeds the other seeds go on")
+    p.add_argument("--min-estimate", type=float, default=None, metavar="MHZ",
+                   help="stop a placement right after placing when nextpnr's estimate (its "
+                   "log's first Max frequency line) is under MHZ, and go on with the next seed "
+                   "(at 84-87 MHz no placement of the chip estimated under 70 finished routing, "
+                   "docs/chip.md 6)")
     p.add_argument("--router", default="router2",
                    help="nextpnr's router, router1 or router2 (default router2: it routes the "
                    "whole chip at 70 MHz "

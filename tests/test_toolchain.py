@@ -84,6 +84,30 @@ def test_a_tool_that_runs_too_long_is_stopped(tmp_path):
     assert log.read_text() == "routing\n"           # the log so far is kept
 
 
+def test_a_tool_is_stopped_when_its_stop_callable_says_why(tmp_path):
+    """``stop`` is polled while the tool runs; its reason stops the tool (a placement whose
+    estimate is too low is not worth routing) and the log so far stays."""
+    import time
+    log = tmp_path / "nextpnr.log"
+    cmd = [sys.executable, "-c", "import time; print('placed', flush=True); time.sleep(30)"]
+    polls = []
+
+    def stop():
+        polls.append(1)
+        return "estimate too low" if "placed" in log.read_text() else None
+
+    t = time.monotonic()
+    with pytest.raises(ToolError, match=r"child was stopped: estimate too low \(its log so far"):
+        run_tool(cmd, log=log, what="child", stop=stop, poll_s=0.1)
+    assert time.monotonic() - t < 20 and polls
+    assert log.read_text() == "placed\n"
+    out = run_tool([sys.executable, "-c", "print('done')"], log=log, what="child",
+                   stop=lambda: None, poll_s=0.1)
+    assert out == "done\n"                     # a stop that never fires changes nothing
+    with pytest.raises(ValueError, match="needs a log"):
+        run_tool(cmd, what="child", stop=stop)
+
+
 def test_build_lock_lets_one_builder_at_a_time_into_a_folder(tmp_path):
     """Two parallel users of one cache folder (test workers, two ``pcnnpose sim`` runs): the
     first builds, the second waits and then finds the build; without the lock both build (and
