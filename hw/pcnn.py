@@ -16,7 +16,7 @@ from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
-from golden.params import DEFAULT, NEURON_STAGES, PcnnParams
+from golden.params import DEFAULT, NEURON_STAGES, PcnnParams, min_width
 from golden.pcnn import first_times, pipeline_lag
 
 from .layouts import (
@@ -376,7 +376,8 @@ class PcnnEngine(wiring.Component):
         the width must be a multiple of N and hold the pipeline's groups between the window
         and the last stage (``N * (stages_before_last + 2)`` pixels)."""
         n = params.lanes
-        need = n * (cls.stages_before_last(params) + 2)
+        need = min_width(n)                 # n * (stages_before_last + 2)
+        assert need == n * (cls.stages_before_last(params) + 2)
         if params.width % n or params.width < need:
             return (f"with {n} lane(s) the engine needs a frame width that is a multiple of {n} "
                     f"and at least {need}, not {params.width}")

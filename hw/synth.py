@@ -405,12 +405,20 @@ def placement_estimate(log_text):
 def _estimate_stop(log_path, min_mhz):
     """A ``run_tool`` ``stop`` callable: the reason to stop once the placement estimate in
     ``log_path`` is known and under ``min_mhz``; None before, or when it is not."""
+    decided = False                 # the estimate came and was high enough: stop reading
+
     def stop():
+        nonlocal decided
+        if decided:
+            return None
         try:
             est = placement_estimate(Path(log_path).read_text(errors="replace"))
         except OSError:
             return None
-        if est is not None and est < min_mhz:
+        if est is None:
+            return None
+        decided = True
+        if est < min_mhz:
             return f"placement estimate {est:g} MHz, under --min-estimate {min_mhz:g}"
         return None
     return stop
