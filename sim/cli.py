@@ -341,16 +341,20 @@ def cmd_synth(args):
         raise UsageError(f"--timeout must be > 0 minutes, not {args.timeout:g}")
     if args.min_estimate is not None and args.min_estimate <= 0:
         raise UsageError(f"--min-estimate must be > 0 MHz, not {args.min_estimate:g}")
+    if args.timing_weight is not None and args.timing_weight < 0:
+        raise UsageError(f"--timing-weight must be >= 0, not {args.timing_weight}")
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seeds=seeds,
                    jobs=args.jobs, router=args.router,
                    tmg_ripup=TMG_RIPUP if args.tmg_ripup is None else args.tmg_ripup,
-                   timeout_s=60 * args.timeout, min_estimate_mhz=args.min_estimate,
+                   timing_weight=args.timing_weight, timeout_s=60 * args.timeout, min_estimate_mhz=args.min_estimate,
                    dp=nominal_detect_params(params))
     if len(r["placements"]) > 1:
         figs = ", ".join(f"seed {q['seed']}: " + (f"{q['fmax_mhz']} MHz" if "error" not in q
                                                   else "did not finish")
                          for q in r["placements"])
         tmg = ", timing-driven rip-up" if r["tmg_ripup"] else ""
+        if r["timing_weight"] is not None:
+            tmg += f", placer timing weight {r['timing_weight']}"
         print(f"placements at a {args.freq:g} MHz target ({args.router}{tmg}): {figs}; "
               f"best: seed {r['seed']}")
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
@@ -1079,6 +1083,9 @@ def build_parser():
                    "at a higher one (86.59 MHz at an 86 MHz target), but at a target out of "
                    "reach it may route until --timeout "
                    "(docs/chip.md 6)")
+    p.add_argument("--timing-weight", type=int, default=None, metavar="N",
+                   help="the placer's timing weight (nextpnr's --placer-heap-timingweight; "
+                   "default: nextpnr's, 10; docs/chip.md 6)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")
     _geometry(p)

@@ -466,6 +466,7 @@ def test_sim_waves_of_one_frame(tmp_path):
     (["synth", "--freq", "0"], "--freq must be > 0"),
     (["synth", "--timeout", "0"], "--timeout must be > 0"),
     (["synth", "--min-estimate", "-5"], "--min-estimate must be > 0"),
+    (["synth", "--timing-weight", "-1"], "--timing-weight must be >= 0"),
     (["sim", "--json", "/proc/pcnnpose-sim.json"], "cannot write"),   # before the simulation
     (["bench", "--json", "/tmp"], "is a folder"),
     (["verilog", "--out", "/tmp", "--top", "nope"], "unknown top"),

@@ -71,6 +71,8 @@ class _Tools:
             seed = int(cmd[cmd.index("--seed") + 1])
             self.calls.append(("nextpnr", seed))
             self.ripup = "--tmg-ripup" in cmd
+            tw = "--placer-heap-timingweight"
+            self.weight = cmd[cmd.index(tw) + 1] if tw in cmd else None
             self.timeout = timeout
             # the netlist must be readable in the placement's own folder, not through a symlink
             net = cwd / cmd[cmd.index("--json") + 1]
@@ -233,6 +235,30 @@ def test_timing_driven_ripup_when_asked_and_kept_apart(tmp_path, tools):
     tools.calls.clear()
     _run(tmp_path, [2])
     assert tools.calls == []          # the plain placement is still there
+
+
+def test_placer_timing_weight_when_asked_and_kept_apart(tmp_path, tools):
+    """nextpnr gets ``--placer-heap-timingweight N`` only when asked for, each weight's
+    placement has its own folder, and a bad weight is refused before any tool runs."""
+    r = _run(tmp_path, [2])
+    assert tools.weight is None and r["timing_weight"] is None
+    tools.calls.clear()
+    r = synth.synthesize("top", seeds=[2], freq_mhz=75, out_dir=tmp_path, log=None,
+                         timing_weight=40)
+    assert tools.calls == [("nextpnr", 2)] and tools.weight == "40"
+    assert r["timing_weight"] == 40
+    assert r["report_dir"] == str(tmp_path / "pnr-75mhz-router2-tw40-seed2")
+    tools.calls.clear()
+    synth.synthesize("top", seeds=[2], freq_mhz=75, out_dir=tmp_path, log=None,
+                     timing_weight=20)
+    assert tools.calls == [("nextpnr", 2)] and tools.weight == "20"   # not the 40 one
+    tools.calls.clear()
+    _run(tmp_path, [2])
+    assert tools.calls == []          # the default weight's placement is still there
+    for bad in (-1, 2.5, True, "40"):
+        with pytest.raises(ValueError, match="timing_weight"):
+            synth.synthesize("top", seeds=[2], out_dir=tmp_path, log=None, timing_weight=bad)
+    assert tools.calls == []
 
 
 def test_the_slack_histogram_is_read_with_its_bounds():
