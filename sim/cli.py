@@ -346,7 +346,8 @@ def cmd_synth(args):
     r = synthesize(args.top, params, args.device, freq_mhz=args.freq, seeds=seeds,
                    jobs=args.jobs, router=args.router,
                    tmg_ripup=TMG_RIPUP if args.tmg_ripup is None else args.tmg_ripup,
-                   timing_weight=args.timing_weight, timeout_s=60 * args.timeout, min_estimate_mhz=args.min_estimate,
+                   timing_weight=args.timing_weight, timeout_s=60 * args.timeout,
+                   min_estimate_mhz=args.min_estimate,
                    dp=nominal_detect_params(params))
     if len(r["placements"]) > 1:
         figs = ", ".join(f"seed {q['seed']}: " + (f"{q['fmax_mhz']} MHz" if "error" not in q
