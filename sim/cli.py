@@ -1086,7 +1086,9 @@ def build_parser():
                    "(docs/chip.md 6)")
     p.add_argument("--timing-weight", type=int, default=None, metavar="N",
                    help="the placer's timing weight (nextpnr's --placer-heap-timingweight; "
-                   "default: nextpnr's, 10; docs/chip.md 6)")
+                   "default: nextpnr's, 10). At 40 four of ten of the chip's placements "
+                   "estimated over 70 MHz, against two of twelve at 10, and each placed in 2/3 "
+                   "of the time (docs/chip.md 6)")
     p.add_argument("--inventory", action="store_true", help="list the top's memories and the "
                    "block RAMs each takes (an estimate; no Yosys run)")
     _geometry(p)
