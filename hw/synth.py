@@ -437,8 +437,8 @@ def _place_and_route(d, top, size, package, freq_mhz, seed, router, log, timeout
                      tmg_ripup, min_estimate=None, timing_weight=None):
     """nextpnr-ecp5 of the netlist in ``d`` at one placement seed, in a folder of its own under
     ``d`` (the netlist linked in: YoWASP's nextpnr cannot read a file through a symlink out of
-    its folder). A finished run of the same netlist, target, seed, router and rip-up option is
-    reused: its figures are in its ``result.json``. Returns that dict."""
+    its folder). A finished run of the same netlist, target, seed, router, rip-up option and timing
+    weight is reused: its figures are in its ``result.json``. Returns that dict."""
     p = _pnr_dir(d, freq_mhz, router, seed, tmg_ripup, timing_weight)
     with build_lock(p):
         return _place_and_route_locked(p, d, top, size, package, freq_mhz, seed, router, log,
