@@ -314,7 +314,7 @@ def _seed_list(text):
 
 
 def cmd_synth(args):
-    from hw.synth import DEVICES, ROUTERS, TMG_RIPUP, synthesize
+    from hw.synth import DEVICES, ROUTERS, TMG_RIPUP, pnr_options_text, synthesize
     from hw.tops import TOPS
     if args.top not in TOPS:
         raise UsageError(f"unknown top {args.top!r}; choose from {', '.join(TOPS)}")
@@ -353,9 +353,7 @@ def cmd_synth(args):
         figs = ", ".join(f"seed {q['seed']}: " + (f"{q['fmax_mhz']} MHz" if "error" not in q
                                                   else "did not finish")
                          for q in r["placements"])
-        tmg = ", timing-driven rip-up" if r["tmg_ripup"] else ""
-        if r["timing_weight"] is not None:
-            tmg += f", placer timing weight {r['timing_weight']}"
+        tmg = pnr_options_text(r["tmg_ripup"], r["timing_weight"])
         print(f"placements at a {args.freq:g} MHz target ({args.router}{tmg}): {figs}; "
               f"best: seed {r['seed']}")
     print(f"{r['top']} on {r['device']}: {r['luts']} LUTs ({r['luts_pct']}%), {r['ffs']} FFs, "
