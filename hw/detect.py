@@ -162,18 +162,24 @@ class TempDiff(wiring.Component):
         pass_on = Signal()               # the held beat goes to the engine this cycle
         m.d.comb += [pass_on.eq(r_valid & self.o.ready & taking),
                      self.i.ready.eq(~r_valid | (self.o.ready & taking))]
+        # Row 0's gate compare (a constant threshold) is made as the beat is registered.
+        ge_row0 = Signal()
         with m.If(self.i.ready):
             m.d.sync += r_valid.eq(self.i.valid)
             with m.If(self.i.valid):
                 m.d.sync += r_beat.eq(self.i.payload)
+                if dp.floor:
+                    m.d.sync += ge_row0.eq(depth_in_layout(self.i.payload).depth >= dp.floor[0])
         beat = r_beat
         gated = Signal(16)
         # The gate's threshold for the row of the next pixel, kept in a register (row 0's is a
-        # constant): the table lookup stays off the input beat's path.
+        # constant): the table lookup stays off the input beat's path, and the choice between
+        # row 0's compare and this row's comes after the compares, not before (the chip's
+        # slowest path with it: r_beat -> threshold mux -> compare -> s_depth, docs/chip.md 6).
         row_thr = Signal(16, init=dp.floor[0] if dp.floor else 0)
         if dp.floor:
-            thr = Mux((state == WAIT) | beat.first, dp.floor[0], row_thr)
-            m.d.comb += gated.eq(Mux(beat.depth >= thr, 0, beat.depth))
+            on_floor = Mux((state == WAIT) | beat.first, ge_row0, beat.depth >= row_thr)
+            m.d.comb += gated.eq(Mux(on_floor, 0, beat.depth))
         else:
             m.d.comb += gated.eq(beat.depth)
         acc = Signal()
@@ -186,28 +192,27 @@ class TempDiff(wiring.Component):
 
         adv = Signal()                   # a pixel (real, pad or flush) enters the pipeline
         start = Signal()                 # ... and it is pixel 0 of a frame
-        a_depth = Signal(16)
         with m.Switch(state):
             with m.Case(WAIT):
                 with m.If(acc & beat.first):
-                    m.d.comb += [adv.eq(1), start.eq(1), a_depth.eq(gated)]
+                    m.d.comb += [adv.eq(1), start.eq(1)]
                     m.d.sync += state.eq(Mux(beat.last, PAD if P > 1 else FLUSH, IN))
             with m.Case(IN):
                 with m.If(acc & beat.first):
                     m.d.sync += [pend.eq(1), pend_depth.eq(gated), pend_last.eq(beat.last),
                                  state.eq(PAD)]
                 with m.Elif(acc):
-                    m.d.comb += [adv.eq(1), a_depth.eq(gated)]
+                    m.d.comb += adv.eq(1)
                     with m.If(beat.last & (pos != P - 1)):
                         m.d.sync += state.eq(PAD)
                     with m.Elif(pos == P - 1):
                         m.d.sync += state.eq(FLUSH)
             with m.Case(PAD):
-                m.d.comb += [adv.eq(1), a_depth.eq(0)]
+                m.d.comb += adv.eq(1)
                 with m.If(pos == P - 1):
                     m.d.sync += state.eq(FLUSH)
             with m.Case(FLUSH):
-                m.d.comb += [adv.eq(1), a_depth.eq(0)]
+                m.d.comb += adv.eq(1)
                 m.d.sync += fl.eq(fl + 1)
                 with m.If(fl == FL - 1):
                     m.d.sync += [fl.eq(0), state.eq(DRAIN)]
@@ -228,7 +233,7 @@ class TempDiff(wiring.Component):
                                          self.counts[k].far.eq(n_far)]
             with m.Case(PEND):
                 with m.If(~full):
-                    m.d.comb += [adv.eq(1), start.eq(1), a_depth.eq(pend_depth)]
+                    m.d.comb += [adv.eq(1), start.eq(1)]
                     m.d.sync += [pend.eq(0),
                                  state.eq(Mux(pend_last, PAD if P > 1 else FLUSH, IN))]
 
@@ -257,6 +262,10 @@ class TempDiff(wiring.Component):
         s_x = Signal(range(W))
         s_y = Signal(range(H + 4))
         s_depth = Signal(16)
+        # The pixel's depth, from the state alone: it is used only when the pipeline advances
+        # (``s_adv``), so the handshake (``acc``, ``beat.first``) need not pick it.
+        pad_or_flush = (state == PAD) | (state == FLUSH)
+        a_depth = Mux(state == PEND, pend_depth, Mux(pad_or_flush, 0, gated))
         m.d.sync += [s_adv.eq(adv), s_j.eq(a_j), s_x.eq(a_x), s_y.eq(a_y), s_depth.eq(a_depth)]
 
         # ---- stage B (three advances on): Q(D(t)) and the stored Q(D(t-1)) of the same pixel;
@@ -688,8 +697,15 @@ class Select(wiring.Component):
                 out.person.eq(person5), out.s.eq(e5_s),
                 out.first.eq(e5_i == 0), out.last.eq(e5_i == P - 1),
             ]
-        with m.If(eadv & e5_v & person5 & final):
+        # The person pixel count takes its increment a cycle late, from a register (`pinc`): the
+        # decision's compare chains end at one flip-flop, not at the counter's 16 clock enables
+        # (the chip's second slowest path with them, docs/chip.md 6). The summary adds the
+        # increment still in flight.
+        pinc = Signal()
+        m.d.sync += pinc.eq(eadv & e5_v & person5 & final)
+        with m.If(pinc):
             m.d.sync += person_n.eq(person_n + 1)
+        person_total = person_n + pinc
         m.d.comb += [
             mask.w_addr.eq(e5_i), mask.w_data.eq(person5), mask.w_en.eq(eadv & e5_v),
             self.o.payload.eq(out),
@@ -735,13 +751,13 @@ class Select(wiring.Component):
                 with m.If(out_valid & out_ready & out.last & final):
                     m.d.comb += self.release.eq(1)
                     m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1),
-                                 epass.eq(0), prev_any.eq(person_n != 0)]
+                                 epass.eq(0), prev_any.eq(person_total != 0)]
                     cnt = self.counts[parity]
                     fields = {name: psum[name] for name, _ in pcnn_summary_layout}
                     fields.update({
                         "fg_current": cnt.near >= cnt.far, "n_near": cnt.near,
                         "n_far": cnt.far,
-                        "person_pixels": person_n,
+                        "person_pixels": person_total,
                         "segments": next_id, "overflow": overflow,
                         "d_cycles": cycles + 1, "d_stalls": stalls + stall_d,
                     })

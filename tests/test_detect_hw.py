@@ -41,6 +41,24 @@ def test_detector_matches_golden_amaranth(stalls):
     assert hw[2]["person"].sum() > 0
 
 
+@pytest.mark.parametrize("stalls", [dict(), dict(in_gap=0.3, out_stall=0.4, seed=5)])
+def test_person_at_the_last_pixel_and_a_gate_on_row_0(stalls):
+    """The person reaches the frame's last pixel, so the person count's last increment is still
+    in flight as the frame ends (the summary must add it), and row 0 has a gate threshold of its
+    own (its compare is made as the beat is registered): both bit-exact with golden."""
+    # the mover of a wider scene, cut to the frame's width: it ends against the right edge
+    frames = [f[:, 7:] for f in mover_frames(12, 31, 14, 3, floor_rows=1, still_from=12,
+                                             holes=0)]
+    dp = DP.replace(floor=tuple([2990] + [NO_FLOOR] * 8 + [2000] * 3))
+    d, f, l = beats_of(frames)
+    want = detect_stream(d, f, l, P24, dp)
+    assert sum(s.mask[-1, -1] for s in want[2]) >= 2
+    ungated = detect_stream(d, f, l, P24, DP.replace(floor=(NO_FLOOR,) + dp.floor[1:]))
+    assert any((a.seg != b.seg).any() for a, b in zip(want[1], ungated[1]))
+    hw = run_amaranth(P24, dp, d, f, l, len(frames), **stalls)
+    check(hw, want, P24, dp)
+
+
 def test_bad_framing_is_followed():
     """Junk before `first`, `last` too early, `last` missing, `first` inside a frame: the
     temporal difference cuts the same frames as the engine and golden."""
