@@ -66,12 +66,15 @@ def _quantise(depth, dp):
     return Mux(depth == 0, dp.qmax, Mux(q > dp.qmax - 1, dp.qmax - 1, q))
 
 
-def _max(a, b):
-    return Mux(a > b, a, b)
+def _max3(a, b, c):
+    """The largest of three, its three compares side by side (one compare deep, not two in a
+    chain: the temporal difference's window extremes were among the chip's slowest paths)."""
+    return Mux((a > b) & (a > c), a, Mux(b > c, b, c))
 
 
-def _min(a, b):
-    return Mux(a < b, a, b)
+def _min3(a, b, c):
+    """The smallest of three, the compares side by side."""
+    return Mux((a < b) & (a < c), a, Mux(b < c, b, c))
 
 
 class TempDiff(wiring.Component):
@@ -301,8 +304,7 @@ class TempDiff(wiring.Component):
             lo = Signal(qb, name=name + "_lo")
             mid = Signal(qb, name=name + "_mid")
             with m.If(s_adv):
-                m.d.sync += [hi.eq(_max(_max(vals[0], vals[1]), vals[2])),
-                             lo.eq(_min(_min(vals[0], vals[1]), vals[2])), mid.eq(vals[1])]
+                m.d.sync += [hi.eq(_max3(*vals)), lo.eq(_min3(*vals)), mid.eq(vals[1])]
             return hi, lo, mid
 
         ct = column(lines(b_q, "lt"), "ct")
@@ -326,7 +328,7 @@ class TempDiff(wiring.Component):
         dpv, ep = shift(cp, "p")
 
         def window(c, d, e):
-            return _max(_max(c[0], d[0]), e[0]), _min(_min(c[1], d[1]), e[1])
+            return _max3(c[0], d[0], e[0]), _min3(c[1], d[1], e[1])
 
         # ---- stage F: the window's extremes and the centre
         names = ("hi_t", "lo_t", "hi_p", "lo_p", "qt", "qp")

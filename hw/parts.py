@@ -545,6 +545,10 @@ class Parts(wiring.Component):
         m.d.comb += [self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data)]
         rem = Signal(SB)
         quo = Signal(8)
+        # The divisor shifted to the step's bit, a register shifted right each step: no barrel
+        # shifter of the count by `dstep` before the compare (the divider's `rem` was among the
+        # chip's slowest endpoints, docs/chip.md 6)
+        dsh = Signal(SB + DIV_STEPS)
         dstep = Signal(range(DIV_STEPS))
         with m.If(busy):
             m.d.sync += cycles.eq(cycles + 1)
@@ -584,13 +588,12 @@ class Parts(wiring.Component):
             with m.Case(DRAIN):
                 with m.If(~pipe_busy):
                     m.d.sync += [state.eq(DIV), rem.eq(nsum), quo.eq(0),
-                                 dstep.eq(DIV_STEPS - 1)]
+                                 dstep.eq(DIV_STEPS - 1), dsh.eq(count << (DIV_STEPS - 1))]
             with m.Case(DIV):
-                sh = Signal(SB + DIV_STEPS)
-                m.d.comb += sh.eq(count << dstep)
-                with m.If(rem >= sh):
-                    m.d.sync += [rem.eq(rem - sh), quo.eq(quo | (1 << dstep))]
-                m.d.sync += dstep.eq(dstep - 1)
+                # dsh == count << dstep
+                with m.If(rem >= dsh):
+                    m.d.sync += [rem.eq(rem - dsh), quo.eq(quo | (1 << dstep))]
+                m.d.sync += [dstep.eq(dstep - 1), dsh.eq(dsh >> 1)]
                 with m.If(dstep == 0):
                     m.d.sync += state.eq(BASE)
             with m.Case(BASE):
