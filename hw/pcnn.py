@@ -366,6 +366,11 @@ class PcnnEngine(wiring.Component):
             "summary": Out(stream.Signature(pcnn_summary_layout)),
         })
 
+    #: The advance's copies (``advs``): control and ingest, the window's old rows, its new
+    #: rows, the four neurons (lane k: ``ADV_NEURON + k % 4``), the lane stages (two halves).
+    ADV_CONTROL, ADV_OLD, ADV_NEW, ADV_NEURON, ADV_LANES = 0, 1, 2, 3, 7
+    ADV_COPIES = 9
+
     @staticmethod
     def compose_levels(params):
         return max(1, (params.lanes - 1).bit_length())
@@ -467,7 +472,17 @@ class PcnnEngine(wiring.Component):
         olast = Signal()
         opix = Signal(range(P + 1))
 
-        adv = Signal()
+        # The advance, in copies: one net to 4600 clock enables was the engine's slowest path
+        # (docs/chip.md 6), so each region gets a copy of its own (ADV_* below). Copies of one
+        # function of the same registers would be merged by Yosys, so copy c reads, for each
+        # bit b of c, the complement twin of one of four registers (``n_*``) instead of the
+        # register: 16 different functions with one value.
+        advs = [Signal(name=f"adv_c{c}") for c in range(self.ADV_COPIES)]
+        adv = advs[self.ADV_CONTROL]
+        ingest_f, n_ingest_f = Signal(init=1), Signal()     # the FSM is in INGEST
+        sweep_f, n_sweep_f = Signal(), Signal(init=1)       # ... in SWEEP
+        n_fetch_on = Signal()
+        n_wok = Signal(init=1)
         ingest = Signal()
         in_frame = Signal()
         stalled = Signal()
@@ -502,7 +517,7 @@ class PcnnEngine(wiring.Component):
         with m.If(adv):
             m.d.sync += at_last.eq(step == last_step - 1)
             with m.If(step == Pg - 1):
-                m.d.sync += fetch_on.eq(0)
+                m.d.sync += [fetch_on.eq(0), n_fetch_on.eq(1)]
             with m.If(step == a_start - 1):
                 m.d.sync += a_on.eq(1)
             with m.If(step == a_start + Pg - 1):
@@ -517,7 +532,8 @@ class PcnnEngine(wiring.Component):
         in_t2 = Signal(tb * N)
         in3 = Signal(group)
         for k in range(N):
-            m.d.comb += [ramp_ports[k].addr.eq(pq_s[8 * k:8 * k + 8]), ramp_ports[k].en.eq(adv)]
+            m.d.comb += [ramp_ports[k].addr.eq(pq_s[8 * k:8 * k + 8]),
+                         ramp_ports[k].en.eq(adv)]
         with m.If(adv):
             m.d.sync += [
                 in_s1.eq(pq_s), in_s2.eq(in_s1),
@@ -542,28 +558,29 @@ class PcnnEngine(wiring.Component):
 
         # ---- window taps for the stage-1 centre group a: old groups a+Wg+1 .. a-1, new groups
         # a-Wg-1 .. a-Wg+1 (from the results)
-        def reg(value, name):
+        def reg(value, name, en):
             r = Signal(group, name=name)
-            with m.If(adv):
+            with m.If(en):
                 m.d.sync += r.eq(value)
             return r
 
-        def delay(value, n, name):
+        def delay(value, n, name, en):
             dl = DelayLine(group, n)
             m.submodules[name] = dl
-            m.d.comb += [dl.en.eq(adv), dl.i.eq(value)]
+            m.d.comb += [dl.en.eq(en), dl.i.eq(value)]
             return dl.o
 
+        old_en, new_en = advs[self.ADV_OLD], advs[self.ADV_NEW]
         prev = Signal(group)                         # the last stage's previous result
         o_wp1 = src                                  # a + Wg + 1
-        o_w = reg(o_wp1, "o_w")                      # a + Wg
-        o_wm1 = reg(o_w, "o_wm1")                    # a + Wg - 1
-        o_p1 = delay(o_wm1, Wg - 2, "old_line")      # a + 1
-        o_0 = reg(o_p1, "o_0")                       # a
-        o_m1 = reg(o_0, "o_m1")                      # a - 1 (the stimulus of its last pixel)
-        n_wm1 = delay(prev, Wg - K - 2, "new_line")  # a - Wg + 1
-        n_w = reg(n_wm1, "n_w")                      # a - Wg
-        n_wp1 = reg(n_w, "n_wp1")                    # a - Wg - 1
+        o_w = reg(o_wp1, "o_w", old_en)              # a + Wg
+        o_wm1 = reg(o_w, "o_wm1", old_en)            # a + Wg - 1
+        o_p1 = delay(o_wm1, Wg - 2, "old_line", old_en)  # a + 1
+        o_0 = reg(o_p1, "o_0", old_en)               # a
+        o_m1 = reg(o_0, "o_m1", old_en)              # a - 1 (the stimulus of its last pixel)
+        n_wm1 = delay(prev, Wg - K - 2, "new_line", new_en)  # a - Wg + 1
+        n_w = reg(n_wm1, "n_w", new_en)              # a - Wg
+        n_wp1 = reg(n_w, "n_wp1", new_en)            # a - Wg - 1
 
         left, right = Signal(), Signal(init=Wg > 1)
         top, bottom = Signal(), Signal(init=H > 1)
@@ -594,7 +611,8 @@ class PcnnEngine(wiring.Component):
                 if k + dx >= N:
                     pres = pres & right
                 present.append(pres)
-            m.d.comb += [nrn.en.eq(adv), nrn.valid.eq(a_on), nrn.centre.eq(o_0[k])]
+            m.d.comb += [nrn.en.eq(advs[self.ADV_NEURON + k % 4]), nrn.valid.eq(a_on),
+                         nrn.centre.eq(o_0[k])]
             for j in range(8):
                 m.d.comb += [nrn.nb[j].eq(nbs[j]), nrn.present[j].eq(present[j])]
         with m.If(adv & a_on):
@@ -612,9 +630,9 @@ class PcnnEngine(wiring.Component):
         # the engine's only feedback loop. Each lane's link test (left's new T equal to my old
         # T) becomes comparisons of prev.t with constants, and each label the minimum of a run
         # of lanes' b (and prev's label when the run reaches back to it).
-        def lstage(name, shape, value):
+        def lstage(name, shape, value, lane=0):
             r = Signal(shape, name=name)
-            with m.If(adv):
+            with m.If(advs[self.ADV_LANES + (2 * lane) // N]):
                 m.d.sync += r.eq(value)
             return r
 
@@ -643,11 +661,12 @@ class PcnnEngine(wiring.Component):
                     mid = r + d - 1
                     nb[(r, k)] = Mux(bmin[(r, mid)] < bmin[(mid + 1, k)], bmin[(r, mid)],
                                      bmin[(mid + 1, k)])
-            lo = [lstage(f"lo{lvl}_{k}", tb, v) for k, v in enumerate(nlo)]
-            hi = [lstage(f"hi{lvl}_{k}", tb, v) for k, v in enumerate(nhi)]
-            bmin = {rk: lstage(f"b{lvl}_{rk[0]}_{rk[1]}", lb, v) for rk, v in nb.items()}
-            cw = [lstage(f"c{lvl}_{k}", word, v) for k, v in enumerate(cw)]
-            sl = [lstage(f"sl{lvl}_{k}", 1, v) for k, v in enumerate(sl)]
+            lo = [lstage(f"lo{lvl}_{k}", tb, v, k) for k, v in enumerate(nlo)]
+            hi = [lstage(f"hi{lvl}_{k}", tb, v, k) for k, v in enumerate(nhi)]
+            bmin = {rk: lstage(f"b{lvl}_{rk[0]}_{rk[1]}", lb, v, rk[1])
+                    for rk, v in nb.items()}
+            cw = [lstage(f"c{lvl}_{k}", word, v, k) for k, v in enumerate(cw)]
+            sl = [lstage(f"sl{lvl}_{k}", 1, v, k) for k, v in enumerate(sl)]
             valid = lstage(f"v{lvl}", 1, valid)
         # Link-test preparation, one group ahead. Lane k's left neighbour gets
         # clip(pt, LO_k, HI_k), LO/HI the composite of lanes 0..k-1 (for lane 0: pt itself), and
@@ -662,8 +681,8 @@ class PcnnEngine(wiring.Component):
         def choose(s_hi, s_lo, on_hi, on_lo, on_p):
             return Mux(s_hi, on_hi, Mux(s_lo, on_lo, on_p))
 
-        lo_f = [lstage(f"lof_{k}", tb, v) for k, v in enumerate(lo)]
-        hi_f = [lstage(f"hif_{k}", tb, v) for k, v in enumerate(hi)]
+        lo_f = [lstage(f"lof_{k}", tb, v, k) for k, v in enumerate(lo)]
+        hi_f = [lstage(f"hif_{k}", tb, v, k) for k, v in enumerate(hi)]
         p2 = prev[N - 1].t
         lo_g, hi_g = lo_f[N - 1], hi_f[N - 1]        # the last stage's composite (group g - 1)
         s_lo = p2 < lo_g
@@ -676,11 +695,11 @@ class PcnnEngine(wiring.Component):
             ge = choose(s_hi, s_lo, hi_g >= phi, lo_g >= phi, p2 >= phi)
             eq = choose(s_hi, s_lo, hi_g == x, lo_g == x, p2 == x)
             left_is_x = ((x == plo) & le) | ((x == phi) & ge) | ((plo < x) & (x < phi) & eq)
-            link.append(lstage(f"link_{k}", 1, sl[k] & (x != never) & left_is_x))
-        flip = [lstage(f"flip_{k}", 1, lo[k] > hi[k]) for k in range(N)]
+            link.append(lstage(f"link_{k}", 1, sl[k] & (x != never) & left_is_x, k))
+        flip = [lstage(f"flip_{k}", 1, lo[k] > hi[k], k) for k in range(N)]
         lo, hi = lo_f, hi_f
-        bmin = {rk: lstage(f"bf_{rk[0]}_{rk[1]}", lb, v) for rk, v in bmin.items()}
-        cw = [lstage(f"cf_{k}", word, v) for k, v in enumerate(cw)]
+        bmin = {rk: lstage(f"bf_{rk[0]}_{rk[1]}", lb, v, rk[1]) for rk, v in bmin.items()}
+        cw = [lstage(f"cf_{k}", word, v, k) for k, v in enumerate(cw)]
         valid = lstage("vf", 1, valid)
 
         # The last stage: the new T of every lane, clip(pt, lo, hi), as a choice among lo, hi and
@@ -752,7 +771,8 @@ class PcnnEngine(wiring.Component):
             first_addr = Mux(forward, 0, Pg - 1)
             m.d.sync += [step.eq(0), fwd.eq(forward), fa.eq(first_addr), ca.eq(first_addr),
                          ax.eq(0), ay.eq(0), left.eq(0), right.eq(Wg > 1), top.eq(0),
-                         bottom.eq(H > 1), fetch_on.eq(1), a_on.eq(0), at_last.eq(0)]
+                         bottom.eq(H > 1), fetch_on.eq(1), n_fetch_on.eq(0), a_on.eq(0),
+                         at_last.eq(0)]
 
         # the store's read port: the sweeps' fetch, or the output pass of the frame before,
         # which runs beside the next frame's ingest (that only writes the store). The ingest
@@ -766,9 +786,24 @@ class PcnnEngine(wiring.Component):
         # `oact | adv`, three LUTs deep from the handshake and then one net to the store's 46
         # block RAMs and 480 bank-output flip-flops: the chip's slowest path (docs/chip.md 6).
         m.d.comb += [store.r_addr.eq(Mux(oact, oa, fa)), store.en.eq(1)]
-        m.d.sync += wok.eq(~oact | (oa > ca + 3))
+        ahead = oa > ca + 3
+        m.d.sync += [wok.eq(~oact | ahead), n_wok.eq(oact & ~ahead)]
         hold = Signal()
         m.d.comb += hold.eq(oact & out_valid & ~wok)
+        self._advances, self._hold = advs, hold      # for tests: the copies are all equal
+
+        # The advance: every cycle of a sweep after the first; in the first (the ingest),
+        # whenever a group is there or the fetch is over, unless the output pass is behind.
+        twins = [(sweep_f, n_sweep_f), (ingest_f, n_ingest_f), (fetch_on, n_fetch_on),
+                 (wok, n_wok)]
+        for c, a in enumerate(advs):
+            sw, ing, fo, wk = (~n if c >> b & 1 else r for b, (r, n) in enumerate(twins))
+            m.d.comb += a.eq(sw | (ing & (~fo | pq_valid) & ~(oact & out_valid & ~wk)))
+
+        def goto(state):
+            m.next = state
+            m.d.sync += [ingest_f.eq(state == "INGEST"), n_ingest_f.eq(state != "INGEST"),
+                         sweep_f.eq(state == "SWEEP"), n_sweep_f.eq(state != "SWEEP")]
 
         with m.FSM(init="INGEST"):
             with m.State("INGEST"):
@@ -777,7 +812,6 @@ class PcnnEngine(wiring.Component):
                 # the pipeline's enable depends on registers only.
                 m.d.comb += ingest.eq(1)
                 consume = fetch_on & pq_valid & ~hold
-                m.d.comb += adv.eq(Mux(fetch_on, pq_valid, 1) & ~hold)
                 closing = lane == N - 1
                 can = a_more & (~closing | ~pq_valid | consume) & ~hold
                 take = Signal()
@@ -829,21 +863,21 @@ class PcnnEngine(wiring.Component):
                     with m.If(fetch_on):
                         m.d.sync += fa.eq(step_addr(fa))
                     with m.If(at_last):
-                        m.next = "SETTLE"
+                        goto("SETTLE")
             with m.State("SWEEP"):
-                m.d.comb += [adv.eq(1), in_frame.eq(1)]
+                m.d.comb += in_frame.eq(1)
                 m.d.sync += step.eq(step + 1)
                 with m.If(fetch_on):
                     m.d.sync += fa.eq(step_addr(fa))
                 with m.If(at_last):
-                    m.next = "SETTLE"
+                    goto("SETTLE")
             with m.State("SETTLE"):
                 # The sweep's last group was written in the cycle before: its change flags
                 # (`pend_t`, `pend_l`) reach `ch_t`/`ch_l` now, so TURN decides from registers
                 # only. Deciding from `pend_t` made the five-LUT compare tree -> `done` -> the
                 # clock enables of the ingest's counters the chip's slowest path (docs/chip.md 6).
                 m.d.comb += in_frame.eq(1)
-                m.next = "TURN"
+                goto("TURN")
             with m.State("TURN"):
                 m.d.comb += in_frame.eq(1)
                 with m.If(oact):
@@ -871,11 +905,11 @@ class PcnnEngine(wiring.Component):
                             pq_valid.eq(0),
                         ]
                         start_sweep(1)
-                        m.next = "INGEST"
+                        goto("INGEST")
                     with m.Else():
                         m.d.sync += labels_valid.eq(~ch_t)
                         start_sweep(~fwd)
-                        m.next = "SWEEP"
+                        goto("SWEEP")
 
         # ---- the output pass of the last finished frame. Group reads flow through the store's
         # pipeline into the output FIFO; a read is only issued when the FIFO has room for it and

@@ -32,7 +32,9 @@ class AmaranthSim:
         self.build_seconds = 0.0
 
     def run(self, depth, first, last, frames, *, in_gap=0.0, out_stall=0.0, sum_stall=0.0,
-            seed=0, max_cycles=None, vcd_file=None, **_):
+            seed=0, max_cycles=None, vcd_file=None, watch=None, **_):
+        """``watch(dut)``, if given, returns an async testbench run in the background beside
+        the producer and the consumer (for tests that look inside the design)."""
         p = self.params
         if max_cycles is None:
             max_cycles = timeout_cycles(p, frames)
@@ -81,6 +83,8 @@ class AmaranthSim:
         sim.add_clock(1e-8)
         sim.add_testbench(producer, background=True)
         sim.add_testbench(consumer)
+        if watch is not None:
+            sim.add_testbench(watch(dut), background=True)
         t = time.time()
         if vcd_file is not None:
             with sim.write_vcd(str(vcd_file)):

@@ -9,6 +9,8 @@ from scenes import edge_frames, random_frames, spiral_frame
 from golden import pcnn
 from golden.params import DEFAULT, PcnnParams
 from hw.pcnn import PcnnEngine
+from sim.host import split_results
+from sim.pysim import AmaranthSim
 
 SMALL = PcnnParams(width=20, height=9)
 
@@ -280,6 +282,35 @@ def test_engine_other_lane_counts(lanes, width):
         edge_frames(p.height, p.width, p)[k] for k in ("spiral", "checkerboard_similar")]
     out = rtl_pcnn(p, frames, **_stalls("both", 6))
     _check(out, frames, p, "both")
+
+
+def test_engine_advance_copies_agree_every_cycle():
+    """The pipeline advance is built in copies, one per region of the engine, each reading
+    complement twins of some of its registers so that Yosys keeps them apart: at every cycle
+    they must all be equal. Frames back to back under heavy output backpressure, so that the
+    ingest waits for the output pass (``hold``) as well as for input."""
+    p = SMALL
+    seen = {"cycles": 0, "differ": 0, "hold": 0, "adv": set()}
+
+    def watch(dut):
+        advs, hold = dut._advances, dut._hold
+
+        async def bench(ctx):
+            async for _, _, *vals in ctx.tick().sample(*advs, hold):
+                *copies, h = vals
+                seen["cycles"] += 1
+                seen["differ"] += len(set(copies)) > 1
+                seen["hold"] += h
+                seen["adv"].add(copies[0])
+        return bench
+
+    rng = np.random.default_rng(8)
+    frames = random_frames(rng, 4, p.height, p.width)
+    out, sums, _ = AmaranthSim("pcnn", p).run(*beats_of(frames), len(frames), watch=watch,
+                                              **_stalls("both", 2))
+    _check(split_results(out, sums, p), frames, p, "both")
+    assert seen["cycles"] > 1000 and seen["hold"] > 0 and seen["adv"] == {0, 1}
+    assert seen["differ"] == 0, f"the advance's copies differed in {seen['differ']} cycles"
 
 
 def test_engine_capture_waits_for_the_linking_threshold():
