@@ -62,15 +62,21 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: **85.76 MHz**, seed 3 at an 87 MHz target, the figure below (``pcnnpose synth --top top
 #: --freq 87 --seeds 3 --tmg-ripup``); seed 2 at 84 83.89; seeds 1 at 84 and 4 at 87 were
 #: stopped at 16-18 min (docs/chip.md 6). Session 37: the same placement of seed 3 (estimate
-#: 76.05 MHz) routed at an 89 MHz target: **87.67 MHz**, the figure below (``pcnnpose synth
+#: 76.05 MHz) routed at an 89 MHz target: **87.67 MHz**, the figure until session 38 (``pcnnpose synth
 #: --top top --freq 89 --seeds 3 --tmg-ripup``, 7 min); at 90 and 92 it routed until stopped.
+#: Session 38: four cuts (the floor gate's compare and ``s_depth``, the selection's person
+#: count, the window extremes' compares, the divider's divisor) and the PCNN advance in nine
+#: copies (netlist ``top-LFE5U-85F-43dd4cf664218d0a``, 19586 LUTs, 15536 FFs): **88.27 MHz**,
+#: seed 3 at the placer's timing weight 40 and an 88 MHz target, the figure below (``pcnnpose
+#: synth --top top --freq 88 --seeds 3 --tmg-ripup --timing-weight 40``, 9 min; 85.62 at 87,
+#: at 89 routed until stopped; docs/chip.md 6, "Session 38").
 #: ``("pcnn", 2)``: the PCNN engine alone with two lanes, session 36 (netlist
 #: ``pcnn-LFE5U-85F-ddbfe423f0610b4c``): 89.06 MHz, seed 4 at 100 MHz with the rip-up
 #: (``pcnnpose synth --top pcnn --lanes 2 --seeds 4 --tmg-ripup``; seed 2 85.07, seed 1 without
 #: the rip-up 74.65; slowest path the sweep advance fanning out to the line store's enables).
 #: Its 100.15 until then was the engine of the PCNN issue (session 2), not re-measured since.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 89.06, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 87.67}
+                     ("top", 2): 75.82, ("top", 4): 88.27}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
