@@ -62,8 +62,9 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: **85.76 MHz**, seed 3 at an 87 MHz target, the figure below (``pcnnpose synth --top top
 #: --freq 87 --seeds 3 --tmg-ripup``); seed 2 at 84 83.89; seeds 1 at 84 and 4 at 87 were
 #: stopped at 16-18 min (docs/chip.md 6). Session 37: the same placement of seed 3 (estimate
-#: 76.05 MHz) routed at an 89 MHz target: **87.67 MHz**, the figure until session 38 (``pcnnpose synth
-#: --top top --freq 89 --seeds 3 --tmg-ripup``, 7 min); at 90 and 92 it routed until stopped.
+#: 76.05 MHz) routed at an 89 MHz target: **87.67 MHz**, the figure until session 38
+#: (``pcnnpose synth --top top --freq 89 --seeds 3 --tmg-ripup``, 7 min); at 90 and 92 it
+#: routed until stopped.
 #: Session 38: four cuts (the floor gate's compare and ``s_depth``, the selection's person
 #: count, the window extremes' compares, the divider's divisor) and the PCNN advance in nine
 #: copies (netlist ``top-LFE5U-85F-43dd4cf664218d0a``, 19586 LUTs, 15536 FFs): **88.27 MHz**,
@@ -75,7 +76,9 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: (``pcnnpose synth --top pcnn --lanes 2 --seeds 4 --tmg-ripup``; seed 2 85.07, seed 1 without
 #: the rip-up 74.65; slowest path the sweep advance fanning out to the line store's enables).
 #: Its 100.15 until then was the engine of the PCNN issue (session 2), not re-measured since.
-MEASURED_FMAX_MHZ = {("pcnn", 2): 89.06, ("detect", 2): 72.7, ("parts", 2): 72.1,
+#: Session 38, the advance in copies (netlist ``pcnn-LFE5U-85F-f8a2161867c83ddc``): seeds 1-4
+#: at 100 MHz with the rip-up 86.51, 77.21, stopped at 12 min, 81.88: **86.51**, the figure.
+MEASURED_FMAX_MHZ = {("pcnn", 2): 86.51, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 88.27}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
