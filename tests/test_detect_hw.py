@@ -45,7 +45,9 @@ def test_detector_matches_golden_amaranth(stalls):
 def test_person_at_the_last_pixel_and_a_gate_on_row_0(stalls):
     """The person reaches the frame's last pixel, so the person count's last increment is still
     in flight as the frame ends (the summary must add it), and row 0 has a gate threshold of its
-    own (its compare is made as the beat is registered): both bit-exact with golden."""
+    own (its compare is made as the beat is registered), inside the wall's noise: pixel 0 of a
+    frame is gated in some frames and not in others, where a stale row threshold (the last
+    row's) would gate it in all. Both bit-exact with golden."""
     # the mover of a wider scene, cut to the frame's width: it ends against the right edge
     frames = [f[:, 7:] for f in mover_frames(12, 31, 14, 3, floor_rows=1, still_from=12,
                                              holes=0)]
