@@ -13,7 +13,7 @@ person mask and the per-segment tables in :class:`Select`; E is double-buffered 
 so the temporal difference of frame t+1 can be written while frame t is still being selected.
 """
 
-from amaranth.hdl import Array, Cat, Const, Module, Mux, Signal
+from amaranth.hdl import Array, Cat, Const, Module, Mux, Signal, Value
 from amaranth.lib import data, stream, wiring
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
@@ -414,6 +414,11 @@ class Select(wiring.Component):
     summary : Out(stream.Signature(detect_summary_layout(dp)))
     """
 
+    #: The emit advance's copies (``eadv``): the pipeline's control, its stages E4 and E5, the
+    #: output register, the table and root reads, and three groups of the cell store's banks.
+    EADV_CONTROL, EADV_E4, EADV_E5, EADV_OUT, EADV_TABLE, EADV_CELLS = 0, 1, 2, 3, 4, 5
+    EADV_COPIES = 8
+
     def __init__(self, params=DEFAULT, dp=DETECT_DEFAULT, passes=1):
         self._params, self._dp = check_detect(self, params, dp)
         if passes not in (1, 2):
@@ -460,7 +465,8 @@ class Select(wiring.Component):
         # deep as one block RAM holds at these widths
         m.submodules.ebuf = ebuf = BankedStore(2, 2 * P, bank_depth=8192)
         m.submodules.mask = mask = BankedStore(1, P, bank_depth=16384)
-        m.submodules.cells = cells = BankedStore(cell, P)
+        ncell = self.EADV_COPIES - self.EADV_CELLS
+        m.submodules.cells = cells = BankedStore(cell, P, en_copies=ncell)
         m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
         t_wr = table.write_port()
         t_rd = table.read_port()
@@ -473,6 +479,7 @@ class Select(wiring.Component):
 
         COLLECT, WAITSUM, EMIT, SUM = range(4)
         state = Signal(range(4))
+        emit_f, n_emit_f = Signal(), Signal(init=1)          # the state is EMIT
         parity = Signal()
         have_prev = Signal()
         next_id = Signal(range(dp.max_segments + 1))
@@ -624,9 +631,8 @@ class Select(wiring.Component):
 
         # ---- emit: E0 (cell read) .. E3 (cell) .. E4 (entry, root read) .. E5 (registered,
         # decided) .. output register
-        out_valid = Signal()
+        out_valid, n_out_valid = Signal(), Signal(init=1)
         out = Signal(detect_out_layout(p))
-        eadv = Signal()
         ei = Signal(range(P + 1))
         # ei < P, kept in a register beside ei: the compare's carry chain stays off the path
         # into the cells' read enables (the chip's slowest path with it, docs/chip.md 6)
@@ -634,16 +640,36 @@ class Select(wiring.Component):
         ev = Signal(BankedStore.LATENCY)         # cell reads in flight, one bit per stage
         ej = [Signal(range(P), name=f"ej{k}") for k in range(BankedStore.LATENCY)]
         emitting = state == EMIT
-        epass = Signal()                         # 1: the second of two emit passes
+        epass, n_epass = Signal(), Signal(init=1)   # 1: the second of two emit passes
         out_ready = Signal()
+
+        def ready_of(ep):
+            return Mux(ep, self.o.ready, self.tap.ready) if self._passes == 2 else self.o.ready
+
         if self._passes == 2:
-            m.d.comb += [out_ready.eq(Mux(epass, self.o.ready, self.tap.ready)),
-                         self.tap.valid.eq(out_valid & ~epass), self.tap.payload.eq(out),
+            m.d.comb += [self.tap.valid.eq(out_valid & ~epass), self.tap.payload.eq(out),
                          self.o.valid.eq(out_valid & epass)]
         else:
-            m.d.comb += [out_ready.eq(self.o.ready), self.o.valid.eq(out_valid)]
+            m.d.comb += self.o.valid.eq(out_valid)
+        m.d.comb += out_ready.eq(ready_of(epass))
         final = epass if self._passes == 2 else Const(1)
-        m.d.comb += eadv.eq(emitting & (~out_valid | out_ready))
+        # The emit advance, in copies: one net reached the cell store's 26 block RAMs and 250
+        # bank-output flip-flops, the pipeline's 130 and the output's 40 (the chip's slowest path
+        # in a routing of session 38, docs/chip.md 6), so each group gets a copy of its own
+        # (EADV_*). Copy c reads, for each bit b of c, the complement twin of one of three
+        # registers instead of the register, so that Yosys does not merge the copies back
+        # (as in the PCNN engine's advance). With one pass `epass` is not read: four copies.
+        eadvs = [Signal(name=f"eadv_c{c}") for c in range(self.EADV_COPIES)]
+        twins = [(emit_f, n_emit_f), (out_valid, n_out_valid), (epass, n_epass)]
+        for c, a in enumerate(eadvs):
+            em, ov, ep = (~n if c >> b & 1 else r for b, (r, n) in enumerate(twins))
+            m.d.comb += a.eq(em & (~ov | ready_of(ep)))
+        self._eadvs, self._twins = eadvs, twins  # for tests: the copies are all equal
+        eadv = eadvs[self.EADV_CONTROL]
+
+        def set_out_valid(v):            # out_valid and its twin
+            return [out_valid.eq(v), n_out_valid.eq(~v if isinstance(v, Value) else 1 - v)]
+
         issue = eadv & e_more
         with m.If(eadv):
             m.d.sync += [ev.eq(Cat(issue, ev[:-1])), ej[0].eq(ei)]
@@ -656,7 +682,7 @@ class Select(wiring.Component):
         e4_t = Signal(p.t_bits)
         e4_s = Signal(8)
         e4_none = Signal()
-        with m.If(eadv):
+        with m.If(eadvs[self.EADV_E4]):
             m.d.sync += [e4_v.eq(ev[-1]), e4_i.eq(ej[-1]), e4_t.eq(c3.cid - NONE),
                          e4_s.eq(c3.s), e4_none.eq(c3.cid >= NONE)]
         # E5: the entry and the canonical id registered (the block RAMs' clock-to-output stays
@@ -668,7 +694,7 @@ class Select(wiring.Component):
         e5_none = Signal()
         e5_root = Signal(p.seg_bits)
         got = Signal(entry)
-        with m.If(eadv):
+        with m.If(eadvs[self.EADV_E5]):
             m.d.sync += [e5_v.eq(e4_v), e5_i.eq(e4_i), e5_t.eq(e4_t), e5_s.eq(e4_s),
                          e5_none.eq(e4_none),
                          e5_root.eq(r_rd.data), got.eq(t_rd.data)]
@@ -691,9 +717,10 @@ class Select(wiring.Component):
             person = person | carry
         person5 = Signal()
         m.d.comb += person5.eq(~e5_none & person)
-        with m.If(eadv):
+        e_out = eadvs[self.EADV_OUT]
+        with m.If(e_out):
+            m.d.sync += set_out_valid(e5_v)
             m.d.sync += [
-                out_valid.eq(e5_v),
                 out.t.eq(Mux(e5_none, e5_t, got.t)),
                 out.seg.eq(Mux(e5_none, p.no_segment, e5_root)),
                 out.person.eq(person5), out.s.eq(e5_s),
@@ -704,20 +731,26 @@ class Select(wiring.Component):
         # (the chip's second slowest path with them, docs/chip.md 6). The summary adds the
         # increment still in flight.
         pinc = Signal()
-        m.d.sync += pinc.eq(eadv & e5_v & person5 & final)
+        m.d.sync += pinc.eq(e_out & e5_v & person5 & final)
         with m.If(pinc):
             m.d.sync += person_n.eq(person_n + 1)
         person_total = person_n + pinc
         m.d.comb += [
-            mask.w_addr.eq(e5_i), mask.w_data.eq(person5), mask.w_en.eq(eadv & e5_v),
+            mask.w_addr.eq(e5_i), mask.w_data.eq(person5), mask.w_en.eq(e_out & e5_v),
             self.o.payload.eq(out),
-            cells.en.eq(Mux(emitting, eadv, 1)),
             cells.r_addr.eq(Mux(emitting, Mux(e_more, ei, 0), s0_addr)),
-            r_rd.addr.eq(c3.cid), r_rd.en.eq(eadv),
+            r_rd.addr.eq(c3.cid), r_rd.en.eq(eadvs[self.EADV_TABLE]),
         ]
+        # while collecting, the cells read every cycle (each group's copy of "not emitting" is
+        # the complement of its copy's EMIT flag)
+        for k in range(ncell):
+            c = self.EADV_CELLS + k
+            em = ~n_emit_f if c & 1 else emit_f
+            m.d.comb += cells.en[k].eq(~em | eadvs[c])
+        self._cell_en, self._emitting = cells.en, emitting      # for tests
         # The table's one read port: S3's number while collecting, E3's while emitting.
         m.d.comb += [t_rd.addr.eq(Mux(emitting, c3.cid, cid3)),
-                     t_rd.en.eq(Mux(emitting, eadv, 1))]
+                     t_rd.en.eq(Mux(emitting, eadvs[self.EADV_TABLE], 1))]
 
         # ---- control
         m.d.comb += self.pcnn_summary.ready.eq(state == WAITSUM)
@@ -743,17 +776,20 @@ class Select(wiring.Component):
                     drained = drained & ~st["v"]
                 with m.If(self.pcnn_summary.valid & drained):
                     m.d.sync += [psum.eq(self.pcnn_summary.payload), state.eq(EMIT),
-                                 ei.eq(0), e_more.eq(1), ev.eq(0), out_valid.eq(0),
-                                 person_n.eq(0)]
+                                 emit_f.eq(1), n_emit_f.eq(0),
+                                 ei.eq(0), e_more.eq(1), ev.eq(0), person_n.eq(0)]
+                    m.d.sync += set_out_valid(0)
                 m.d.comb += self.pcnn_summary.ready.eq(drained)
             with m.Case(EMIT):
                 with m.If(out_valid & out_ready & out.last & ~final):
-                    m.d.sync += [epass.eq(1), ei.eq(0), e_more.eq(1), ev.eq(0),
-                                 out_valid.eq(0)]
+                    m.d.sync += [epass.eq(1), n_epass.eq(0), ei.eq(0), e_more.eq(1), ev.eq(0)]
+                    m.d.sync += set_out_valid(0)
                 with m.If(out_valid & out_ready & out.last & final):
                     m.d.comb += self.release.eq(1)
-                    m.d.sync += [out_valid.eq(0), state.eq(SUM), busy.eq(0), sum_valid.eq(1),
-                                 epass.eq(0), prev_any.eq(person_total != 0)]
+                    m.d.sync += [state.eq(SUM), emit_f.eq(0), n_emit_f.eq(1), busy.eq(0),
+                                 sum_valid.eq(1), epass.eq(0), n_epass.eq(1),
+                                 prev_any.eq(person_total != 0)]
+                    m.d.sync += set_out_valid(0)
                     cnt = self.counts[parity]
                     fields = {name: psum[name] for name, _ in pcnn_summary_layout}
                     fields.update({
@@ -805,6 +841,7 @@ class Detector(wiring.Component):
         m.submodules.diff = diff = TempDiff(p, dp)
         m.submodules.pcnn = eng = PcnnEngine(p)
         m.submodules.select = sel = Select(p, dp, passes=self._passes)
+        self._select = sel                       # for tests that look inside
         wiring.connect(m, wiring.flipped(self.i), diff.i)
         wiring.connect(m, diff.o, eng.i)
         wiring.connect(m, eng.o, sel.i)

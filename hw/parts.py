@@ -214,10 +214,12 @@ def dp16kd_bank(m, name, depth, width, addr0, wdata, we, q0, addr1, q1):
             p_WRITEMODE_B="NORMAL", p_GSR="DISABLED", **ports)
 
 
-def _geom_layout():
-    # corner offsets: x0 - 1, x1, y0 - 1, y1 (the corners a box's sum reads), and the area
+def _geom_layout(width):
+    # corner offsets: x0 - 1, x1, and the rows' y0 - 1, y1 times the frame width (the corners a
+    # box's sum reads: a row's address offset needs no multiplier), and the area
     c = signed((OFFSET_MAX + 1).bit_length() + 1)
-    return data.StructLayout({"x0": c, "x1": c, "y0": c, "y1": c,
+    r = signed(((OFFSET_MAX + 1) * width).bit_length() + 1)
+    return data.StructLayout({"x0": c, "x1": c, "y0w": r, "y1w": r,
                               "area": ((2 * OFFSET_MAX + 1) ** 2).bit_length()})
 
 
@@ -252,7 +254,7 @@ class Parts(wiring.Component):
         L = tb.n_layers
         NB = 2 * L + 1                       # boxes: the pixel itself, then two per layer
         SB = sat_bits(p)
-        gl = _geom_layout()
+        gl = _geom_layout(W)
         # comparisons: box sums (< 2**SB), n(x) * A and thresholds x area (< 2**(8 + area bits))
         wide = signed(max(SB, 8 + Shape.cast(gl["area"].shape).width) + 2)
 
@@ -263,9 +265,9 @@ class Parts(wiring.Component):
         roi_rd = roi_mem.read_port()
         geom_init = []
         for k in range(SCALES):
-            geom_init.append({"x0": -1, "x1": 0, "y0": -1, "y1": 0, "area": 1})
+            geom_init.append({"x0": -1, "x1": 0, "y0w": -W, "y1w": 0, "area": 1})
             for x0, x1, y0, y1, area in tb.geometry[k]:
-                geom_init.append({"x0": x0 - 1, "x1": x1, "y0": y0 - 1, "y1": y1,
+                geom_init.append({"x0": x0 - 1, "x1": x1, "y0w": (y0 - 1) * W, "y1w": y1 * W,
                                   "area": area})
         m.submodules.geom = geom = Memory(shape=gl, depth=SCALES * NB, init=geom_init)
         g_rd = geom.read_port()
@@ -434,33 +436,41 @@ class Parts(wiring.Component):
         m.d.comb += issue.eq(stepping & ~frozen)
         box = j
         m.d.comb += g_rd.addr.eq(gbase + box)
-        i1 = dict(v=Signal(), x=Signal(range(W)), y=Signal(range(H)), box=Signal(range(NB)))
-        m.d.sync += [i1["v"].eq(issue), i1["x"].eq(px), i1["y"].eq(py), i1["box"].eq(box)]
+        # the pixel's row as an address, y * W, in shifted adds (no multiplier on the way to the
+        # table's read addresses: with one they were the part stage's slowest paths)
+        yw = sum(py << b for b in range(W.bit_length()) if W >> b & 1)
+        i1 = dict(v=Signal(), x=Signal(range(W)), yw=Signal(range(P)), box=Signal(range(NB)))
+        m.d.sync += [i1["v"].eq(issue), i1["x"].eq(px), i1["yw"].eq(yw), i1["box"].eq(box)]
         # the geometry registered (I1 -> I1r) before the corner arithmetic
         g = Signal(gl)
         i1r = {n: Signal.like(v, name=f"i1r_{n}") for n, v in i1.items()}
         m.d.sync += [g.eq(g_rd.data)] + [i1r[n].eq(i1[n]) for n in i1]
         i1 = i1r
 
-        def clamp(v, top):
-            return Mux(v < -1, -1, Mux(v > top, top, v))
+        def clamp(v, low, top):
+            return Mux(v < low, low, Mux(v > top, top, v))
 
-        # the box's four corners: (y1, x1), (y0 - 1, x1), (y1, x0 - 1), (y0 - 1, x0 - 1)
+        # the box's four corners: (y1, x1), (y0 - 1, x1), (y1, x0 - 1), (y0 - 1, x0 - 1); rows
+        # as multiples of W (row -1 is -W: its corners read 0, whatever the address)
         cx1, cx0 = Signal(signed(10)), Signal(signed(10))
-        cya, cyb = Signal(signed(10)), Signal(signed(10))
-        m.d.comb += [cx1.eq(clamp(i1["x"] + g.x1, W - 1)), cx0.eq(clamp(i1["x"] + g.x0, W - 1)),
-                     cya.eq(clamp(i1["y"] + g.y1, H - 1)), cyb.eq(clamp(i1["y"] + g.y0, H - 1))]
+        rw = signed(Shape.cast(gl["y1w"].shape).width + 2)
+        cya, cyb = Signal(rw), Signal(rw)
+        m.d.comb += [cx1.eq(clamp(i1["x"] + g.x1, -1, W - 1)),
+                     cx0.eq(clamp(i1["x"] + g.x0, -1, W - 1)),
+                     cya.eq(clamp(i1["yw"] + g.y1w, -W, (H - 1) * W)),
+                     cyb.eq(clamp(i1["yw"] + g.y0w, -W, (H - 1) * W))]
+        ab = len(Signal(range(P)))
         i2 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
-                  cx1=Signal(range(W)), cx0=Signal(range(W)), cya=Signal(range(H)),
-                  cyb=Signal(range(H)), z=Signal(4))
+                  cx1=Signal(range(W)), cx0=Signal(range(W)), cya=Signal(ab),
+                  cyb=Signal(ab), z=Signal(4))
         m.d.sync += [i2["v"].eq(i1["v"]), i2["box"].eq(i1["box"]), i2["area"].eq(g.area),
-                     i2["cx1"].eq(cx1[:8]), i2["cx0"].eq(cx0[:8]), i2["cya"].eq(cya[:8]),
-                     i2["cyb"].eq(cyb[:8]),
+                     i2["cx1"].eq(cx1[:len(i2["cx1"])]), i2["cx0"].eq(cx0[:len(i2["cx0"])]),
+                     i2["cya"].eq(cya[:ab]), i2["cyb"].eq(cyb[:ab]),
                      i2["z"].eq(Cat((cx1 < 0) | (cya < 0), (cx1 < 0) | (cyb < 0),
                                     (cx0 < 0) | (cya < 0), (cx0 < 0) | (cyb < 0)))]
         corner = {"a": (i2["cya"], i2["cx1"]), "b": (i2["cyb"], i2["cx1"]),
                   "c": (i2["cya"], i2["cx0"]), "d": (i2["cyb"], i2["cx0"])}
-        caddr = {n: y * W + x for n, (y, x) in corner.items()}
+        caddr = {n: (y + x)[:ab] for n, (y, x) in corner.items()}
         # SatStore port A: the build's writes, or a corner read; port B: the build's read of
         # the row above, or a corner read; ports C and D: corner reads
         m.d.comb += [
@@ -683,6 +693,7 @@ class PartsTop(wiring.Component):
         m = Module()
         p, dp = self._params, self._dp
         m.submodules.detect = det = Detector(p, dp, passes=2)
+        self._detect = det                       # for tests that look inside
         m.submodules.parts = parts = Parts(self._tables, p)
         m.submodules.merge = merge = Merge(p)
         m.submodules.keys = keys = KeyPointSums(p)

@@ -233,9 +233,14 @@ class BankedStore(wiring.Component):
     (``en`` gates all three stages). Writes take effect one cycle after ``w_en`` (the write
     address and data are registered); a read issued after that sees the new word.
 
+    With ``en_copies`` = n > 1, ``en`` is n copies of one enable, all bits equal (the user
+    builds them apart, so that no one net reaches every bank): the banks are split into n
+    groups in order, group k enabled by bit k; the bank select and the output register by
+    bit 0.
+
     Members
     -------
-    en : In(1)
+    en : In(en_copies)
     r_addr : In(range(depth))
     r_data : Out(shape)
     w_addr : In(range(depth))
@@ -245,14 +250,17 @@ class BankedStore(wiring.Component):
 
     LATENCY = 3
 
-    def __init__(self, shape, depth, bank_depth=2048):
+    def __init__(self, shape, depth, bank_depth=2048, en_copies=1):
         if depth < 1:
             raise ValueError(f"depth must be >= 1, not {depth}")
+        if en_copies < 1:
+            raise ValueError(f"en_copies must be >= 1, not {en_copies}")
         self._shape = shape
         self._depth = depth
         self._bank_depth = min(bank_depth, depth)
+        self._en_copies = en_copies
         super().__init__({
-            "en": In(1), "r_addr": In(range(depth)), "r_data": Out(shape),
+            "en": In(en_copies), "r_addr": In(range(depth)), "r_data": Out(shape),
             "w_addr": In(range(depth)), "w_data": In(shape), "w_en": In(1),
         })
 
@@ -267,28 +275,30 @@ class BankedStore(wiring.Component):
         m.d.sync += [wa.eq(self.w_addr), wd.eq(self.w_data), we.eq(self.w_en)]
         sel1 = Signal(range(nbanks))
         sel2 = Signal(range(nbanks))
-        with m.If(self.en):
+        en0 = self.en[0]
+        with m.If(en0):
             m.d.sync += [sel1.eq(self.r_addr >> abits), sel2.eq(sel1)]
         outs = []
         for k in range(nbanks):
             depth_k = min(bd, self._depth - k * bd)
+            en_k = self.en[k * self._en_copies // nbanks]
             mem = Memory(shape=self._shape, depth=depth_k, init=[])
             m.submodules[f"bank{k}"] = mem
             rd = mem.read_port()
             wr = mem.write_port()
             m.d.comb += [
                 rd.addr.eq(self.r_addr[:abits] if nbanks > 1 else self.r_addr),
-                rd.en.eq(self.en),
+                rd.en.eq(en_k),
                 wr.addr.eq(wa[:abits] if nbanks > 1 else wa),
                 wr.data.eq(wd),
                 wr.en.eq(we & ((wa >> abits) == k)),
             ]
             q = Signal.like(self.r_data, name=f"q{k}")
-            with m.If(self.en):
+            with m.If(en_k):
                 m.d.sync += q.eq(rd.data)
             outs.append(q)
         out = Signal.like(self.r_data)
-        with m.If(self.en):
+        with m.If(en0):
             with m.Switch(sel2):
                 for k, q in enumerate(outs):
                     with m.Case(k):

@@ -13,6 +13,7 @@ from test_detect_hw import DP, P24
 from test_parts_golden import random_model
 
 from golden.features import nominal_focal
+from golden.floor import NO_FLOOR
 from golden.params import DEFAULT, DETECT_DEFAULT
 from golden.select import detect_stream, gate
 from golden.tree import (
@@ -61,6 +62,68 @@ def test_parts_top_matches_golden_amaranth(layers, stalls):
     out, sums, _ = AmaranthSim("parts", P24, dp=DP, tables=tables).run(d, f, l, len(frames),
                                                                         **stalls)
     assert check(split_results(out, sums, P24), d, f, l, P24, DP, tables) > 100
+
+
+def test_person_in_the_frame_corner_clamps_the_boxes():
+    """A person reaching the frame's last row and last column: boxes around those pixels run
+    off the frame and are clamped to the table's last row and column, which then differ from
+    the row and column before them (elsewhere the masked map's edges are 0, so a clamp one row
+    or column short would go unseen). Bit-exact with golden."""
+    frames = [f[:, 7:] for f in mover_frames(12, 31, 16, 3, floor_rows=1, still_from=12,
+                                             holes=0)]
+    dp = DP.replace(floor=tuple([NO_FLOOR] * 12))
+    d, f, l = beats_of(frames)
+    sels = detect_stream(d, f, l, P24, dp)[2]
+    assert sum(int(s.mask[-1].any() and s.mask[:, -1].any()) for s in sels) >= 3
+    model = random_model(2, np.random.default_rng(2))
+    tables = model.tables(*nominal_focal(P24), P24)
+    out, sums, _ = AmaranthSim("parts", P24, dp=dp, tables=tables).run(d, f, l, len(frames),
+                                                                        out_stall=0.2, seed=1)
+    assert check(split_results(out, sums, P24), d, f, l, P24, dp, tables) > 100
+
+
+@pytest.mark.parametrize("top", ["detect", "parts"])
+def test_selection_emit_advance_copies_agree_every_cycle(top):
+    """The selection's emit advance is built in copies (one per group of its registers and of
+    the cell store's banks), each reading complement twins of some of its registers so that
+    Yosys keeps them apart: at every cycle they must all be equal, and each bank group's
+    enable must be "not emitting, or advance". One emit pass (the detection top) and two (the
+    body-part top: the part stage's pass, then the output's), under backpressure on both.
+    The twins must be their registers' complements at every cycle too (a twin left stale is
+    harmless only while the readies it chooses between agree)."""
+    model = random_model(2, np.random.default_rng(2))
+    tables = model.tables(*nominal_focal(P24), P24)
+    seen = {"cycles": 0, "stalled": 0, "adv": set()}
+
+    def watch(dut):
+        sel = dut._select if top == "detect" else dut._detect._select
+        n = len(sel._cell_en)
+
+        async def bench(ctx):
+            twins = [v for pair in sel._twins for v in pair]
+            async for _, _, *vals in ctx.tick().sample(*sel._eadvs, sel._cell_en, sel._emitting,
+                                                       *twins):
+                *copies, en, emitting = vals[:-len(twins)]
+                tw = vals[-len(twins):]
+                seen["cycles"] += 1
+                assert all(r != n for r, n in zip(tw[::2], tw[1::2])), \
+                    f"cycle {seen['cycles']}: twins {tw}"
+                # at once: a wrong copy can stall the pipeline for good
+                assert len(set(copies)) == 1, f"cycle {seen['cycles']}: copies {copies}"
+                want = (1 - emitting) | copies[0]
+                assert en == want * ((1 << n) - 1), f"cycle {seen['cycles']}: bank enables " \
+                    f"{en:0{n}b}, advance {copies[0]}, emitting {emitting}"
+                seen["stalled"] += emitting and not copies[0]
+                seen["adv"].add(copies[0])
+        return bench
+
+    frames = mover_frames(12, 24, 4, 2) + random_frames(np.random.default_rng(1), 1, 12, 24)
+    d, f, l = beats_of(frames)
+    out, sums, _ = AmaranthSim(top, P24, dp=DP, tables=tables).run(
+        d, f, l, len(frames), watch=watch, in_gap=0.2, out_stall=0.5, seed=3)
+    if top == "parts":
+        check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
+    assert seen["cycles"] > 1000 and seen["stalled"] > 100 and seen["adv"] == {0, 1}
 
 
 def test_parts_top_verilator_many_frames_with_stalls():
