@@ -646,9 +646,11 @@ class PcnnEngine(wiring.Component):
                 m.d.sync += r.eq(value)
             return r
 
+        # Every clamp here has lo <= hi: a neuron's own (t1 <= t0, so t1 <= h), and so each
+        # composite (a clamp is monotonic: lo' = clip(lo1, lo2, hi2) <= clip(hi1, lo2, hi2) = hi'),
+        # so the two comparisons stand side by side (they were in series until session 39)
         def clip(x, lo, hi):
-            up = Mux(x < lo, lo, x)
-            return Mux(up > hi, hi, up)
+            return Mux(x < lo, lo, Mux(x > hi, hi, x))
 
         lo = [Mux(n.sim_left, n.t1, n.h) for n in nrns]
         hi = [n.h for n in nrns]
@@ -657,6 +659,7 @@ class PcnnEngine(wiring.Component):
         sl = [n.sim_left for n in nrns]
         valid = nrns[0].out_valid
         levels = self.compose_levels(p)
+        clamps = list(zip(lo, hi))           # every clamp of the lane stages (for a test)
         for lvl in range(levels):
             d = 1 << lvl
             nlo, nhi = list(lo), list(hi)
@@ -673,6 +676,7 @@ class PcnnEngine(wiring.Component):
                                      bmin[(mid + 1, k)])
             lo = [lstage(f"lo{lvl}_{k}", tb, v, k) for k, v in enumerate(nlo)]
             hi = [lstage(f"hi{lvl}_{k}", tb, v, k) for k, v in enumerate(nhi)]
+            clamps.extend(zip(lo, hi))
             bmin = {rk: lstage(f"b{lvl}_{rk[0]}_{rk[1]}", lb, v, rk[1])
                     for rk, v in nb.items()}
             cw = [lstage(f"c{lvl}_{k}", word, v, k) for k, v in enumerate(cw)]
@@ -696,7 +700,7 @@ class PcnnEngine(wiring.Component):
         p2 = prev[N - 1].t
         lo_g, hi_g = lo_f[N - 1], hi_f[N - 1]        # the last stage's composite (group g - 1)
         s_lo = p2 < lo_g
-        s_hi = Mux(s_lo, lo_g > hi_g, p2 > hi_g)
+        s_hi = ~s_lo & (p2 > hi_g)
         link = []
         for k in range(N):
             x = cw[k].t
@@ -706,19 +710,16 @@ class PcnnEngine(wiring.Component):
             eq = choose(s_hi, s_lo, hi_g == x, lo_g == x, p2 == x)
             left_is_x = ((x == plo) & le) | ((x == phi) & ge) | ((plo < x) & (x < phi) & eq)
             link.append(lstage(f"link_{k}", 1, sl[k] & (x != never) & left_is_x, k))
-        flip = [lstage(f"flip_{k}", 1, lo[k] > hi[k], k) for k in range(N)]
         lo, hi = lo_f, hi_f
         bmin = {rk: lstage(f"bf_{rk[0]}_{rk[1]}", lb, v, rk[1]) for rk, v in bmin.items()}
         cw = [lstage(f"cf_{k}", word, v, k) for k, v in enumerate(cw)]
         valid = lstage("vf", 1, valid)
 
-        # The last stage: the new T of every lane, clip(pt, lo, hi), as a choice among lo, hi and
-        # pt by two comparisons side by side (``flip``: lo > hi, a register), and the labels.
+        # The last stage: the new T of every lane, clip(pt, lo, hi), and the labels.
+        clamps.extend(zip(lo, hi))
+        self._clamps = clamps
         pt, pl = prev[N - 1].t, prev[N - 1].lab
-        t_new = []
-        for k in range(N):
-            below = pt < lo[k]
-            t_new.append(choose(Mux(below, flip[k], pt > hi[k]), below, hi[k], lo[k], pt))
+        t_new = [clip(pt, lo[k], hi[k]) for k in range(N)]
         l_new = []
         for k in range(N):
             # The run of lanes ending at k whose links all hold back to lane r.

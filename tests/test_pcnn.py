@@ -284,6 +284,40 @@ def test_engine_other_lane_counts(lanes, width):
     _check(out, frames, p, "both")
 
 
+def test_engine_lane_clamps_are_ordered():
+    """The lane stages compare each clamp's two bounds side by side, which is right only if
+    every clamp has lo <= hi: the neurons' own (t1 <= h) and their composites. Four lanes (two
+    composition levels), frames with similar and dissimilar neighbours and invalid pixels, and
+    depth ramps where a pixel's similar neighbours fire before its own t1 (where h = t1 binds);
+    every clamp at every cycle."""
+    p = PcnnParams(width=44, height=7, lanes=4)
+    seen = {"cycles": 0, "bounds": set()}
+
+    def watch(dut):
+        flat = [v for pair in dut._clamps for v in pair]
+        seen["clamps"] = len(dut._clamps)
+
+        async def bench(ctx):
+            async for _, _, *vals in ctx.tick().sample(*flat):
+                seen["cycles"] += 1
+                for lo, hi in zip(vals[::2], vals[1::2]):
+                    assert lo <= hi, f"cycle {seen['cycles']}: a clamp [{lo}, {hi}]"
+                    seen["bounds"].add(lo < hi)
+        return bench
+
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:p.height, 0:p.width]
+    # a gradient of tau a pixel: similar neighbours that fired before a pixel's own t1
+    ramp = (1000 + p.tau * (1 << p.shift) * xx + 10 * yy).astype(np.uint16)
+    frames = random_frames(rng, 2, p.height, p.width) + [ramp, ramp[:, ::-1].copy()] + [
+        edge_frames(p.height, p.width, p)[k] for k in ("spiral", "checkerboard_similar")]
+    out, sums, _ = AmaranthSim("pcnn", p).run(*beats_of(frames), len(frames), watch=watch,
+                                              **_stalls("both", 5))
+    _check(split_results(out, sums, p), frames, p, "both")
+    assert seen["cycles"] > 1000 and seen["bounds"] == {False, True}
+    assert seen["clamps"] == 4 * 4              # the neurons', two levels', the last stage's
+
+
 def test_engine_advance_copies_agree_every_cycle():
     """The pipeline advance is built in copies, one per region of the engine, each reading
     complement twins of some of its registers so that Yosys keeps them apart: at every cycle
