@@ -551,8 +551,14 @@ class Parts(wiring.Component):
 
         # ---- control
         sum_valid = Signal()
-        sum_data = Signal(parts_summary_layout)
-        m.d.comb += [self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data)]
+        # The summary is read from the registers themselves, which hold still in SUM (the cycle
+        # counter stops there; nothing is counted or built): no copy of them registered under
+        # the end-of-frame decision, whose fan-out into 110 clock enables and two 32-bit adders
+        # were among the part stage's slowest paths (docs/chip.md 6)
+        out_sum = parts_summary_layout(self.summary.payload)
+        m.d.comb += [self.summary.valid.eq(sum_valid), out_sum.bucket.eq(bucket),
+                     out_sum.roi_pixels.eq(count), out_sum.near_sum.eq(nsum),
+                     out_sum.p_cycles.eq(cycles), out_sum.p_stalls.eq(stalls)]
         rem = Signal(SB)
         quo = Signal(8)
         # The divisor shifted to the step's bit, a register shifted right each step: no barrel
@@ -560,12 +566,12 @@ class Parts(wiring.Component):
         # chip's slowest endpoints, docs/chip.md 6)
         dsh = Signal(SB + DIV_STEPS)
         dstep = Signal(range(DIV_STEPS))
-        with m.If(busy):
+        with m.If(busy & (state != SUM)):
             m.d.sync += cycles.eq(cycles + 1)
         # A stall is counted a cycle after it happens, as in the selection stage (`stalled`
         # reads the scan's end compare, the FIFO's level and the read pipeline's valid bits:
         # into the 32-bit counter's enable that was the chip's slowest path, docs/chip.md 6);
-        # the summary adds the last one
+        # the last one is in by SUM (the last cycle before it is no stall)
         stall_d = Signal()
         m.d.sync += stall_d.eq(busy & stalled)
         with m.If(stall_d):
@@ -615,11 +621,6 @@ class Parts(wiring.Component):
             with m.Case(SCAN):
                 with m.If(all_done & (fifo.level == 0)):
                     m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
-                    m.d.sync += [sum_data.bucket.eq(bucket),
-                                 sum_data.roi_pixels.eq(count),
-                                 sum_data.near_sum.eq(nsum),
-                                 sum_data.p_cycles.eq(cycles + 1),
-                                 sum_data.p_stalls.eq(stalls + stall_d)]
             with m.Case(SUM):
                 with m.If(self.summary.ready):
                     m.d.sync += [sum_valid.eq(0), state.eq(BUILD), busy.eq(0), bx.eq(0),
