@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from golden.params import DEFAULT
 from golden.train import FrameData, pixel_set
 from golden.tree import MAX_LAYERS, N_PARTS, PART_NAMES, Model, classify, steps_per_pixel
 
@@ -91,14 +92,15 @@ def confusion_json(conf):
             "unlabelled": rows[:, 0].astype(int).tolist(), "pixels": int(tot.sum())}
 
 
-def model_memory(model: Model):
-    """Bits the hardware holds for a model: the leaf ROM, the per-scale bin geometry and
-    threshold ROMs (``hw/parts.py``), beside the per-pixel work."""
+def model_memory(model: Model, width=DEFAULT.width):
+    """Bits the hardware holds for a model at a frame ``width`` (the geometry ROM's row offsets
+    are multiples of it): the leaf ROM, the per-scale bin geometry and threshold ROMs
+    (``hw/parts.py``), beside the per-pixel work."""
     from golden.features import SCALES
     from hw.parts import _geom_layout
     L = model.n_layers
     leaf_bits = 4 ** L * 12
-    geom_bits = SCALES * (2 * L + 1) * _geom_layout().size
+    geom_bits = SCALES * (2 * L + 1) * _geom_layout(width).size
     thr_bits = SCALES * L * 3 * 32
     return {"leaf_rom_bits": leaf_bits, "geometry_rom_bits": geom_bits,
             "threshold_rom_bits": thr_bits, "total_bytes": (leaf_bits + geom_bits + thr_bits) // 8,
