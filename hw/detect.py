@@ -270,11 +270,17 @@ class TempDiff(wiring.Component):
         pad_or_flush = (state == PAD) | (state == FLUSH)
         a_depth = Mux(state == PEND, pend_depth, Mux(pad_or_flush, 0, gated))
         m.d.sync += [s_adv.eq(adv), s_j.eq(a_j), s_x.eq(a_x), s_y.eq(a_y), s_depth.eq(a_depth)]
+        # whether the pixel is a real one (not the flush's) and its store address, registered
+        # beside s_j from the position's compare (made in parallel with the handshake): the
+        # compare's carry chain into the store's 13 banks was the chip's slowest path in a
+        # routing of session 39 (docs/chip.md 6)
+        a_real, s_addr = Signal(), Signal(range(P))
+        pos_real = pos < P
+        m.d.sync += [a_real.eq(start | pos_real), s_addr.eq(Mux(start | ~pos_real, 0, pos))]
 
         # ---- stage B (three advances on): Q(D(t)) and the stored Q(D(t-1)) of the same pixel;
         # the depth is quantised between the first and the second register
-        a_real = s_j < P
-        m.d.comb += [store.r_addr.eq(Mux(a_real, s_j, 0)), store.en.eq(s_adv)]
+        m.d.comb += [store.r_addr.eq(s_addr), store.en.eq(s_adv)]
         vals = dict(q=s_depth, j=s_j, x=s_x, y=s_y, real=a_real)
         widths = dict(q=16, j=range(jmax), x=range(W), y=range(H + 4), real=1)
         for k in range(BankedStore.LATENCY):

@@ -447,6 +447,8 @@ class PcnnEngine(wiring.Component):
         ch_t = Signal()
         ch_l = Signal()
         sweeps = Signal(8)
+        sweeps1 = Signal(9, init=1)        # sweeps + 1, and whether that is the last allowed
+        sw_last = Signal(init=p.max_sweeps == 1)
         step = Signal(range(last_step + 2))
         fa = Signal(range(Pg))           # real group address fetched this step
         fa1 = Signal(range(Pg))
@@ -773,10 +775,17 @@ class PcnnEngine(wiring.Component):
         # handshake nor the frame-done decision reaches their 64 flip-flops (docs/chip.md 6:
         # they were among the slowest endpoints). The summary adds the increment still in
         # flight; the one in flight at the restart belongs to the frame that ended.
+        # The summary takes the totals from counters kept one and two ahead (`cycles1`,
+        # `cycles2`, `stalls1`), chosen by the increment in flight: no 32-bit adder between the
+        # frame-done decision's inputs and the summary (docs/chip.md 6, session 39).
         inc, sinc, restart = Signal(), Signal(), Signal()
+        cycles1, cycles2, stalls1 = Signal(32, init=1), Signal(32, init=2), Signal(32, init=1)
         m.d.sync += [inc.eq(in_frame), sinc.eq(in_frame & stalled), restart.eq(0),
                      cycles.eq(Mux(restart, 0, cycles + inc)),
-                     stalls.eq(Mux(restart, 0, stalls + sinc))]
+                     cycles1.eq(Mux(restart, 1, cycles1 + inc)),
+                     cycles2.eq(Mux(restart, 2, cycles2 + inc)),
+                     stalls.eq(Mux(restart, 0, stalls + sinc)),
+                     stalls1.eq(Mux(restart, 1, stalls1 + sinc))]
 
         def start_sweep(forward):
             first_addr = Mux(forward, 0, Pg - 1)
@@ -897,21 +906,23 @@ class PcnnEngine(wiring.Component):
                     m.d.comb += stalled.eq(1)
                 with m.Else():
                     done = labels_valid & ~ch_t & ~ch_l
-                    m.d.sync += [sweeps.eq(sweeps + 1), ch_t.eq(0), ch_l.eq(0)]
-                    with m.If(done | (sweeps + 1 == p.max_sweeps)):
+                    m.d.sync += [sweeps.eq(sweeps1), sweeps1.eq(sweeps1 + 1),
+                                 sw_last.eq(sweeps1 + 1 == p.max_sweeps), ch_t.eq(0), ch_l.eq(0)]
+                    with m.If(done | sw_last):
                         # the frame is done: its output pass starts, and beside it the next
                         # frame's ingest; the summary waits for the last result to be taken
                         m.d.sync += [
                             oa.eq(0), more.eq(1), ov.eq(0), oact.eq(1),
-                            fsum.sweeps.eq(sweeps + 1),
+                            fsum.sweeps.eq(sweeps1),
                             fsum.converged.eq(done),
                             fsum.short.eq(short),
                             fsum.long.eq(long_),
                             fsum.dropped.eq(dropped),
-                            fsum.cycles.eq(cycles + inc + 1),
-                            fsum.stalls.eq(stalls + sinc),
+                            fsum.cycles.eq(Mux(inc, cycles2, cycles1)),
+                            fsum.stalls.eq(Mux(sinc, stalls1, stalls)),
                             started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
-                            restart.eq(1), sweeps.eq(0), labels_valid.eq(1),
+                            restart.eq(1), sweeps.eq(0), sweeps1.eq(1),
+                            sw_last.eq(p.max_sweeps == 1), labels_valid.eq(1),
                             lane.eq(0), apos.eq(0), a_more.eq(1), a_final.eq(P == 1),
                             pq_valid.eq(0),
                         ]
