@@ -71,6 +71,13 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: seed 3 at the placer's timing weight 40 and an 88 MHz target, the figure below (``pcnnpose
 #: synth --top top --freq 88 --seeds 3 --tmg-ripup --timing-weight 40``, 9 min; 85.62 at 87,
 #: at 89 routed until stopped; docs/chip.md 6, "Session 38").
+#: Session 39: the selection's emit advance in eight copies, the part stage's corner rows
+#: premultiplied by the width, the PCNN clamps' compares side by side, the part summary read
+#: from its registers, TempDiff's store address and the PCNN frame-done decision from
+#: registers (netlist ``top-LFE5U-85F-d90515f2e8110c88``, 19584 LUTs, 15563 FFs, 7 DSPs):
+#: **88.49 MHz**, seed 3 (estimate 73.28) at weight 40 and an 89 MHz target, the figure below
+#: (``pcnnpose synth --top top --freq 89 --seeds 3 --tmg-ripup --timing-weight 40``, 9 min;
+#: 87.83 at 88; docs/chip.md 6, "Session 39").
 #: ``("pcnn", 2)``: the PCNN engine alone with two lanes, session 36 (netlist
 #: ``pcnn-LFE5U-85F-ddbfe423f0610b4c``): 89.06 MHz, seed 4 at 100 MHz with the rip-up
 #: (``pcnnpose synth --top pcnn --lanes 2 --seeds 4 --tmg-ripup``; seed 2 85.07, seed 1 without
@@ -79,7 +86,7 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: Session 38, the advance in copies (netlist ``pcnn-LFE5U-85F-f8a2161867c83ddc``): seeds 1-4
 #: at 100 MHz with the rip-up 86.51, 77.21, stopped at 12 min, 81.88: **86.51**, the figure.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 86.51, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 88.27}
+                     ("top", 2): 75.82, ("top", 4): 88.49}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
