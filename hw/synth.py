@@ -85,7 +85,10 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: Its 100.15 until then was the engine of the PCNN issue (session 2), not re-measured since.
 #: Session 38, the advance in copies (netlist ``pcnn-LFE5U-85F-f8a2161867c83ddc``): seeds 1-4
 #: at 100 MHz with the rip-up 86.51, 77.21, stopped at 12 min, 81.88: **86.51**, the figure.
-MEASURED_FMAX_MHZ = {("pcnn", 2): 86.51, ("detect", 2): 72.7, ("parts", 2): 72.1,
+#: Session 39 changed the engine (lane clamps, frame-done decision; netlist
+#: ``pcnn-LFE5U-85F-2b0b396041cf1d8c``): seed 1 at 100 MHz with the rip-up **83.83**, the figure
+#: (one placement; docs/pcnn.md).
+MEASURED_FMAX_MHZ = {("pcnn", 2): 83.83, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 88.49}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
