@@ -459,7 +459,7 @@ class Parts(wiring.Component):
                      cx0.eq(clamp(i1["x"] + g.x0, -1, W - 1)),
                      cya.eq(clamp(i1["yw"] + g.y1w, -W, (H - 1) * W)),
                      cyb.eq(clamp(i1["yw"] + g.y0w, -W, (H - 1) * W))]
-        ab = len(Signal(range(P)))
+        ab = Shape.cast(range(P)).width
         i2 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
                   cx1=Signal(range(W)), cx0=Signal(range(W)), cya=Signal(ab),
                   cyb=Signal(ab), z=Signal(4))
