@@ -234,6 +234,11 @@ class Parts(wiring.Component):
     summary : Out(stream.Signature(parts_summary_layout))
     """
 
+    #: The scan's move in copies, one per group of what it enables: the queue (and the
+    #: control), the ROI map's read pipeline, the scan's position, the ROI map's read address.
+    MOVE_QUEUE, MOVE_PIPE, MOVE_SCAN, MOVE_ROI = 0, 1, 2, 3
+    MOVE_COPIES = 4
+
     def __init__(self, tables, params=DEFAULT):
         self._params, self._tables = check_tables(self, params, tables)
         super().__init__({
@@ -375,41 +380,69 @@ class Parts(wiring.Component):
         qd = SCAN_QUEUE
         qw = len(qx)
         q_mem = Array(Signal(qw + len(qy), name=f"cq{k}") for k in range(qd))
-        q_wp, q_rp = Signal(range(qd)), Signal(range(qd))
+        # the write pointer one-hot: the free entry it points at is written every cycle the
+        # queue has room, and a push only moves it on, so no entry's enable waits for the push
+        # decision (with it, the queue's entries were among the chip's slowest endpoints,
+        # docs/chip.md 6)
+        q_wsel = Signal(qd, init=1)
+        q_rp = Signal(range(qd))
         q_cnt = Signal(range(qd + 1))
+        # `q_cnt != 0`, `q_cnt != qd` and `state == SCAN` in registers beside them, and the
+        # stepper's last step (`j == steps - 1` while stepping): the scan's decisions read
+        # registers only (from the state and the count they were the chip's slowest path)
+        q_any = Signal()
+        q_room, n_q_room = Signal(init=1), Signal()
+        in_scan, n_in_scan = Signal(), Signal(init=1)
         stepping = Signal()
         px, py = Signal(range(W)), Signal(range(H))
         j = Signal(range(self.steps))
-        last_step = stepping & (j == self.steps - 1)
-        want = (state == SCAN) & (~stepping | last_step) & (q_cnt != 0)
+        last_step = Signal()
+        want = in_scan & (~stepping | last_step) & q_any
         frozen = Signal()
         start = Signal()
-        move = Signal()
-        m.d.comb += [frozen.eq(want & ~can_start), start.eq(want & can_start),
-                     move.eq((state == SCAN) & ~frozen & (~seen | (q_cnt != qd)))]
+        m.d.comb += [frozen.eq(want & ~can_start), start.eq(want & can_start)]
+        # The scan's move, in copies (MOVE_*): one net reached the queue, the read pipeline,
+        # the scan's position and the ROI map's read address. Copy c reads, for each bit b of
+        # c, the complement twin of one of two registers instead of the register, so that Yosys
+        # does not merge the copies back (as in the selection's emit advance)
+        moves = [Signal(name=f"move_c{c}") for c in range(self.MOVE_COPIES)]
+        twins = [(in_scan, n_in_scan), (q_room, n_q_room)]
+        for c, mv in enumerate(moves):
+            sc, room = (~n if c >> b & 1 else r for b, (r, n) in enumerate(twins))
+            m.d.comb += mv.eq(sc & ~frozen & (~seen | room))
+        self._scan = dict(moves=moves, twins=twins, in_scan=in_scan, state=state,
+                          last_step=last_step, stepping=stepping, j=j, q_cnt=q_cnt,
+                          q_any=q_any, q_room=q_room)        # for tests
+        move = moves[self.MOVE_QUEUE]
         push = move & seen
         done_px = Signal()            # a pixel's result goes into the FIFO this cycle
         with m.If(start & ~done_px):
             m.d.sync += inflight.eq(inflight + 1)
         with m.Elif(~start & done_px):
             m.d.sync += inflight.eq(inflight - 1)
+        for k in range(qd):
+            with m.If(q_wsel[k] & q_room):
+                m.d.sync += q_mem[k].eq(Cat(qx, qy))
         with m.If(push):
-            m.d.sync += [q_mem[q_wp].eq(Cat(qx, qy)),
-                         q_wp.eq(Mux(q_wp == qd - 1, 0, q_wp + 1))]
+            m.d.sync += q_wsel.eq(q_wsel.rotate_left(1))
         with m.If(start):
             m.d.sync += q_rp.eq(Mux(q_rp == qd - 1, 0, q_rp + 1))
         with m.If(push & ~start):
-            m.d.sync += q_cnt.eq(q_cnt + 1)
+            m.d.sync += [q_cnt.eq(q_cnt + 1), q_any.eq(1), q_room.eq(q_cnt != qd - 1),
+                         n_q_room.eq(q_cnt == qd - 1)]
         with m.Elif(~push & start):
-            m.d.sync += q_cnt.eq(q_cnt - 1)
+            m.d.sync += [q_cnt.eq(q_cnt - 1), q_any.eq(q_cnt != 1), q_room.eq(1),
+                         n_q_room.eq(0)]
         with m.If(stepping & ~frozen):
-            m.d.sync += j.eq(j + 1)
+            m.d.sync += [j.eq(j + 1), last_step.eq(j == self.steps - 2)]
         with m.If(start):
             head = q_mem[q_rp]
-            m.d.sync += [px.eq(head[:qw]), py.eq(head[qw:]), j.eq(0), stepping.eq(1)]
+            # steps >= 3 (steps_per_pixel): a pixel's first step is never its last
+            m.d.sync += [px.eq(head[:qw]), py.eq(head[qw:]), j.eq(0), last_step.eq(0),
+                         stepping.eq(1)]
         with m.Elif(last_step & ~frozen):
             m.d.sync += stepping.eq(0)
-        all_done = ((state == SCAN) & scan_done & ~rv & ~r2v & ~qv & (q_cnt == 0) & ~stepping
+        all_done = (in_scan & scan_done & ~rv & ~r2v & ~qv & ~q_any & ~stepping
                     & (inflight == 0))
 
         def advance(x, y, a):
@@ -419,10 +452,11 @@ class Parts(wiring.Component):
                     sa.eq(Mux(at_end, a + W - (xmax - xmin), a + 1))]
 
         # the read pipeline moves one place: R2 -> Q, R1 -> R2, the scan's next pixel -> R1
-        with m.If(move):
+        with m.If(moves[self.MOVE_PIPE]):
             m.d.sync += [qx.eq(r2x), qy.eq(r2y), qv.eq(r2v), qbit.eq(r2bit),
                          r2x.eq(rx), r2y.eq(ry), r2v.eq(rv),
                          r2bit.eq(roi_rd.data)]
+        with m.If(moves[self.MOVE_SCAN]):
             with m.If(~scan_done):
                 m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
                 m.d.sync += advance(sx, sy, sa)
@@ -431,7 +465,7 @@ class Parts(wiring.Component):
 
         # the ROI map: the scan's next address, or R1's again while the scan waits (its data
         # must still be there when the scan moves on)
-        m.d.comb += roi_rd.addr.eq(Mux(move, sa, ra))
+        m.d.comb += roi_rd.addr.eq(Mux(moves[self.MOVE_ROI], sa, ra))
         issue = Signal()
         m.d.comb += issue.eq(stepping & ~frozen)
         box = j
@@ -617,10 +651,11 @@ class Parts(wiring.Component):
                              sx.eq(xmin), sy.eq(Mux(count_zero, ymax + 1, ymin)),
                              scan_done.eq(count_zero),
                              sa.eq(sa_pre), rv.eq(0), r2v.eq(0), qv.eq(0),
-                             state.eq(SCAN)]
+                             state.eq(SCAN), in_scan.eq(1), n_in_scan.eq(0)]
             with m.Case(SCAN):
                 with m.If(all_done & (fifo.level == 0)):
-                    m.d.sync += [state.eq(SUM), sum_valid.eq(1)]
+                    m.d.sync += [state.eq(SUM), sum_valid.eq(1), in_scan.eq(0),
+                                 n_in_scan.eq(1)]
             with m.Case(SUM):
                 with m.If(self.summary.ready):
                     m.d.sync += [sum_valid.eq(0), state.eq(BUILD), busy.eq(0), bx.eq(0),
@@ -696,6 +731,7 @@ class PartsTop(wiring.Component):
         m.submodules.detect = det = Detector(p, dp, passes=2)
         self._detect = det                       # for tests that look inside
         m.submodules.parts = parts = Parts(self._tables, p)
+        self._parts = parts
         m.submodules.merge = merge = Merge(p)
         m.submodules.keys = keys = KeyPointSums(p)
         # a register slice after the selection's output pass: the merge's ready (from the

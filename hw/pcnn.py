@@ -446,8 +446,7 @@ class PcnnEngine(wiring.Component):
         labels_valid = Signal(init=1)
         ch_t = Signal()
         ch_l = Signal()
-        sweeps = Signal(8)
-        sweeps1 = Signal(9, init=1)        # sweeps + 1, and whether that is the last allowed
+        sweeps1 = Signal(9, init=1)        # the sweeps so far + 1
         sw_last = Signal(init=p.max_sweeps == 1)
         step = Signal(range(last_step + 2))
         fa = Signal(range(Pg))           # real group address fetched this step
@@ -469,7 +468,6 @@ class PcnnEngine(wiring.Component):
         pq_valid = Signal()              # ingest: an assembled group waits for the sweep
         pq_s = Signal(8 * N)
         dropped = Signal(16)
-        cycles = Signal(32)
         stalls = Signal(32)
         sum_valid = Signal()
         sum_data = Signal(pcnn_summary_layout)
@@ -781,7 +779,6 @@ class PcnnEngine(wiring.Component):
         inc, sinc, restart = Signal(), Signal(), Signal()
         cycles1, cycles2, stalls1 = Signal(32, init=1), Signal(32, init=2), Signal(32, init=1)
         m.d.sync += [inc.eq(in_frame), sinc.eq(in_frame & stalled), restart.eq(0),
-                     cycles.eq(Mux(restart, 0, cycles + inc)),
                      cycles1.eq(Mux(restart, 1, cycles1 + inc)),
                      cycles2.eq(Mux(restart, 2, cycles2 + inc)),
                      stalls.eq(Mux(restart, 0, stalls + sinc)),
@@ -906,7 +903,7 @@ class PcnnEngine(wiring.Component):
                     m.d.comb += stalled.eq(1)
                 with m.Else():
                     done = labels_valid & ~ch_t & ~ch_l
-                    m.d.sync += [sweeps.eq(sweeps1), sweeps1.eq(sweeps1 + 1),
+                    m.d.sync += [sweeps1.eq(sweeps1 + 1),
                                  sw_last.eq(sweeps1 + 1 == p.max_sweeps), ch_t.eq(0), ch_l.eq(0)]
                     with m.If(done | sw_last):
                         # the frame is done: its output pass starts, and beside it the next
@@ -921,7 +918,7 @@ class PcnnEngine(wiring.Component):
                             fsum.cycles.eq(Mux(inc, cycles2, cycles1)),
                             fsum.stalls.eq(Mux(sinc, stalls1, stalls)),
                             started.eq(0), ended.eq(0), short.eq(0), long_.eq(0), dropped.eq(0),
-                            restart.eq(1), sweeps.eq(0), sweeps1.eq(1),
+                            restart.eq(1), sweeps1.eq(1),
                             sw_last.eq(p.max_sweeps == 1), labels_valid.eq(1),
                             lane.eq(0), apos.eq(0), a_more.eq(1), a_final.eq(P == 1),
                             pq_valid.eq(0),

@@ -126,6 +126,56 @@ def test_selection_emit_advance_copies_agree_every_cycle(top):
     assert seen["cycles"] > 1000 and seen["stalled"] > 100 and seen["adv"] == {0, 1}
 
 
+def test_scan_move_copies_and_flags_agree_every_cycle(monkeypatch):
+    """The part stage's scan decides from registers: ``in_scan`` (state is SCAN), ``q_any``
+    and ``q_room`` (the queue's count is not 0, not full) and ``last_step`` (stepping, and
+    ``j`` is the last step) are kept beside what they stand for, and its move is built in
+    copies that read complement twins. At every cycle each flag must equal what it stands
+    for, the twins their registers' complements, and the copies each other. A 3-entry label
+    FIFO and a stalled output make the scan wait (frozen) often, and a six-layer tree keeps
+    the queue full at times."""
+    import hw.parts
+    monkeypatch.setattr(hw.parts, "FIFO_DEPTH", 3)
+    model = random_model(6, np.random.default_rng(4))
+    tables = model.tables(*nominal_focal(P24), P24)
+    seen = {"cycles": 0, "moved": set(), "full": 0, "last": 0}
+
+    def watch(dut):
+        sc = dut._parts._scan
+        steps = dut._parts.steps
+        names = ["in_scan", "state", "last_step", "stepping", "j", "q_cnt", "q_any", "q_room"]
+        twins = [v for pair in sc["twins"] for v in pair]
+
+        async def bench(ctx):
+            async for _, _, *vals in ctx.tick().sample(*sc["moves"], *twins,
+                                                       *(sc[n] for n in names)):
+                seen["cycles"] += 1
+                c = seen["cycles"]
+                copies = vals[:len(sc["moves"])]
+                tw = vals[len(copies):len(copies) + len(twins)]
+                v = dict(zip(names, vals[len(copies) + len(twins):]))
+                # at once: a wrong flag can stop the scan for good
+                assert all(r != n for r, n in zip(tw[::2], tw[1::2])), f"cycle {c}: twins {tw}"
+                assert len(set(copies)) == 1, f"cycle {c}: move copies {copies}"
+                assert v["in_scan"] == (v["state"] == 4), f"cycle {c}: {v}"
+                assert v["q_any"] == (v["q_cnt"] != 0), f"cycle {c}: {v}"
+                assert v["q_room"] == (v["q_cnt"] != hw.parts.SCAN_QUEUE), f"cycle {c}: {v}"
+                assert v["last_step"] == (v["stepping"] and v["j"] == steps - 1), \
+                    f"cycle {c}: {v}"
+                seen["moved"].add(copies[0])
+                seen["full"] += not v["q_room"]
+                seen["last"] += v["last_step"]
+        return bench
+
+    frames = mover_frames(12, 24, 6, 5) + random_frames(np.random.default_rng(7), 1, 12, 24)
+    d, f, l = beats_of(frames)
+    out, sums, _ = AmaranthSim("parts", P24, dp=DP, tables=tables).run(
+        d, f, l, len(frames), watch=watch, in_gap=0.2, out_stall=0.5, seed=5)
+    check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
+    assert seen["cycles"] > 1000 and seen["moved"] == {0, 1}
+    assert seen["full"] > 10 and seen["last"] > 10, seen
+
+
 def test_parts_top_verilator_many_frames_with_stalls():
     """Verilator, 30 frames of a mover that stops, a six-layer random tree, random stalls."""
     model = random_model(6, np.random.default_rng(9))
