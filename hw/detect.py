@@ -240,6 +240,16 @@ class TempDiff(wiring.Component):
                     m.d.sync += [pend.eq(0),
                                  state.eq(Mux(pend_last, PAD if P > 1 else FLUSH, IN))]
 
+        # The threshold of the row below the next pixel's, looked up from the registered row
+        # every cycle (no handshake before the table): it is a cycle late after the row moves
+        # on, and the next move is at least two advances later (width >= 3; a frame's start
+        # puts the next pixel at (1, 0)). The table lookup with its row adder behind the
+        # handshake was among the slowest paths into `row_thr` (docs/chip.md 6).
+        if dp.floor:
+            thr_below = Signal(16)
+            below = Array([Const(v, 16) for v in dp.floor[1:]] + [Const(0, 16)] * 4)   # py <= H + 3
+            m.d.sync += thr_below.eq(below[py])
+            self._row_thr, self._py = row_thr, py        # for tests
         a_j = Mux(start, 0, pos)
         a_x = Mux(start, 0, px)
         a_y = Mux(start, 0, py)
@@ -252,12 +262,8 @@ class TempDiff(wiring.Component):
             m.d.sync += [pos.eq(Mux(start, 1, pos1)), px.eq(Mux(start, px_s, px1)),
                          py.eq(Mux(start, py_s, py1))]
             if dp.floor:
-                rb = max(1, (H - 1).bit_length())
-                table = Array([Const(v, 16) for v in dp.floor])
-                row_next = Signal(16)
-                m.d.comb += row_next.eq(table[py1[:rb]])
-                m.d.sync += row_thr.eq(Mux(start, dp.floor[py_s] if py_s < H else 0,
-                                           row_next))
+                m.d.sync += row_thr.eq(Mux(start, dp.floor[py_s],
+                                           Mux(wrap, thr_below, row_thr)))
         # The window pipeline runs one cycle behind the advance: its clock enable (hundreds of
         # registers, the store, the line buffers) comes from a register, not from the handshake.
         s_adv = Signal()
@@ -847,7 +853,7 @@ class Detector(wiring.Component):
         m.submodules.diff = diff = TempDiff(p, dp)
         m.submodules.pcnn = eng = PcnnEngine(p)
         m.submodules.select = sel = Select(p, dp, passes=self._passes)
-        self._select = sel                       # for tests that look inside
+        self._select, self._diff = sel, diff     # for tests that look inside
         wiring.connect(m, wiring.flipped(self.i), diff.i)
         wiring.connect(m, diff.o, eng.i)
         wiring.connect(m, eng.o, sel.i)

@@ -935,9 +935,21 @@ class PcnnEngine(wiring.Component):
         # for those in flight, so the FIFO never overflows and, once full, never runs dry while
         # reads are pending. Once the last result has been taken, the summary is published
         # (when the one before has been taken).
+        # The FIFO's level plus the reads in flight, kept as a thermometer code (`occ[k]`: more
+        # than k) that moves up with an issue and down with a pop: the issue reads one register
+        # bit, not an adder and a compare of the FIFO's level (they were among the slowest
+        # paths into `oa`, docs/chip.md 6). It equals `fout.level + ov[0] + .. + ov[LF - 1]`
+        # at every cycle: a read issued is in flight LF cycles, then written into the FIFO.
+        occ = Signal(8)
+        issue = Signal()
+        pop = fout.r_en
+        m.d.comb += issue.eq(oact & more & ~occ[7])
+        with m.If(issue & ~pop):
+            m.d.sync += occ.eq(Cat(1, occ[:-1]))
+        with m.Elif(~issue & pop):
+            m.d.sync += occ.eq(occ[1:])
+        self._occ, self._out_fifo, self._out_ov = occ, fout, ov      # for tests
         with m.If(oact):
-            inflight = ov[0] + ov[1] + ov[2]
-            issue = more & (fout.level + inflight < 8)
             m.d.sync += ov.eq(Cat(issue, ov[:-1]))
             with m.If(issue):
                 m.d.sync += [oa.eq(oa + 1), more.eq(oa != Pg - 1)]
@@ -949,7 +961,7 @@ class PcnnEngine(wiring.Component):
                     rg[v].s.eq(stored[v].s),
                 ]
             m.d.comb += [fout.w_en.eq(ov[LF - 1]), fout.w_data.eq(rg)]
-            drained = ~more & (inflight == 0) & (fout.level == 0)
+            drained = ~more & ~occ[0]
             with m.If(drained & ~sum_valid):
                 m.d.sync += [sum_valid.eq(1), sum_data.eq(fsum), oact.eq(0),
                              olane.eq(0), ofirst.eq(1), olast.eq(0), opix.eq(0)]

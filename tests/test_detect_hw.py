@@ -61,6 +61,39 @@ def test_person_at_the_last_pixel_and_a_gate_on_row_0(stalls):
     check(hw, want, P24, dp)
 
 
+def test_floor_gate_row_threshold_follows_the_row():
+    """The floor gate's threshold for the next pixel's row is a register, moved on at each row
+    from a lookup of the row below made a cycle ahead: at every cycle it must be the table's
+    entry for the row of the next pixel. Every row a threshold of its own (a stale one is
+    seen), frames cut short and too long (a new frame starts the rows over) and stalls; the
+    masks bit-exact with golden."""
+    p = P24
+    dp = DP.replace(floor=tuple(2100 + 40 * v for v in range(p.height)))
+    good = mover_frames(12, 24, 5, 7, floor_rows=2)
+    n = p.pixels
+    d, f, l = framed_beats([(good[0], n, n - 1), (good[1], 50, 49), (good[2], n, None),
+                            (good[3], n, n - 1), (good[4], n, n - 1)])
+    want = detect_stream(d, f, l, p, dp)
+    seen = {"cycles": 0, "rows": set()}
+
+    def watch(dut):
+        row_thr, py = dut._diff._row_thr, dut._diff._py
+
+        async def bench(ctx):
+            async for _, _, thr, y in ctx.tick().sample(row_thr, py):
+                seen["cycles"] += 1
+                if y < p.height:
+                    assert thr == dp.floor[y], f"cycle {seen['cycles']}: row {y}, threshold " \
+                        f"{thr}, not {dp.floor[y]}"
+                    seen["rows"].add(y)
+        return bench
+
+    out, sums, _ = AmaranthSim("detect", p, dp=dp).run(d, f, l, len(want[0]), watch=watch,
+                                                      in_gap=0.3, out_stall=0.3, seed=6)
+    check(split_results(out, sums, p), want, p, dp)
+    assert seen["cycles"] > 1000 and seen["rows"] == set(range(p.height))
+
+
 def test_bad_framing_is_followed():
     """Junk before `first`, `last` too early, `last` missing, `first` inside a frame: the
     temporal difference cuts the same frames as the engine and golden."""

@@ -347,6 +347,38 @@ def test_engine_advance_copies_agree_every_cycle():
     assert seen["differ"] == 0, f"the advance's copies differed in {seen['differ']} cycles"
 
 
+def test_output_pass_occupancy_counts_the_fifo_and_reads_in_flight():
+    """The output pass issues a read while its output FIFO has room for it and the reads in
+    flight; that occupancy is a register (a thermometer code moved by issues and pops), which
+    must equal the FIFO's level plus the reads in flight at every cycle. One that counted one
+    short would overflow the FIFO, one too many would leave a gap in the output. Heavy output
+    backpressure, so that the FIFO is full for long stretches; two lanes and four."""
+    seen = {"cycles": 0, "full": 0, "levels": set()}
+
+    def watch(dut):
+        occ, fifo, ov = dut._occ, dut._out_fifo, dut._out_ov
+
+        async def bench(ctx):
+            async for _, _, th, level, fly in ctx.tick().sample(occ, fifo.level, ov):
+                seen["cycles"] += 1
+                n = bin(th).count("1")
+                # a thermometer code: the ones at the bottom
+                assert th == (1 << n) - 1, f"cycle {seen['cycles']}: occupancy {th:08b}"
+                assert n == level + bin(fly).count("1"), \
+                    f"cycle {seen['cycles']}: occupancy {n}, level {level}, in flight {fly:b}"
+                seen["full"] += n == 8
+                seen["levels"].add(n)
+        return bench
+
+    for p in (SMALL, PcnnParams(width=44, height=7, lanes=4)):
+        rng = np.random.default_rng(p.lanes)
+        frames = random_frames(rng, 3, p.height, p.width)
+        out, sums, _ = AmaranthSim("pcnn", p).run(*beats_of(frames), len(frames), watch=watch,
+                                                  **_stalls("both", 7))
+        _check(split_results(out, sums, p), frames, p, "both")
+    assert seen["cycles"] > 1000 and seen["full"] > 100 and seen["levels"] == set(range(9))
+
+
 def test_engine_capture_waits_for_the_linking_threshold():
     """A gradient of tau per pixel: far pixels are captured by a similar neighbour that fired
     earlier, but not before their own linking threshold t1 (T = min(t0, max(t1, T_j)))."""
