@@ -131,7 +131,10 @@ class TempDiff(wiring.Component):
 
         # Q(D(t-1)): read three advances ahead of its use, written when used (registered
         # bank outputs keep the block RAMs' clock-to-output off the window's compare chain)
-        m.submodules.store = store = BankedStore(qb, P)
+        # A pixel's reference word is read three advances before it is written, and a frame's
+        # last writes land during the flush, whose reads are of pixel 0: no read meets a landing
+        # write, so no read-before-write emulation (`tests/test_detect_hw.py` checks it)
+        m.submodules.store = store = BankedStore(qb, P, rw_check=False)
 
         # ---- framing (golden.pcnn.split_stream), the gate, and the advance source
         WAIT, IN, PAD, FLUSH, DRAIN, END, PEND = range(7)

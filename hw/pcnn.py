@@ -238,6 +238,13 @@ class BankedStore(wiring.Component):
     groups in order, group k enabled by bit k; the bank select and the output register by
     bit 0.
 
+    With ``rw_check=False`` the user promises that no read is issued at the address whose write
+    lands in that cycle (``w_en`` the cycle before, at that ``w_addr``): the block RAMs' word
+    is undefined then. The banks carry Yosys' ``no_rw_check``, and Yosys maps them without its
+    emulation of a read before a write on another port (a register of the write data and a
+    multiplexer after every bank output bit, on the way into the bank output registers).
+    The simulators still read the old word; ``tests/test_pcnn.py`` checks the promise.
+
     Members
     -------
     en : In(en_copies)
@@ -250,7 +257,7 @@ class BankedStore(wiring.Component):
 
     LATENCY = 3
 
-    def __init__(self, shape, depth, bank_depth=2048, en_copies=1):
+    def __init__(self, shape, depth, bank_depth=2048, en_copies=1, rw_check=True):
         if depth < 1:
             raise ValueError(f"depth must be >= 1, not {depth}")
         if en_copies < 1:
@@ -259,6 +266,7 @@ class BankedStore(wiring.Component):
         self._depth = depth
         self._bank_depth = min(bank_depth, depth)
         self._en_copies = en_copies
+        self._rw_check = rw_check
         super().__init__({
             "en": In(en_copies), "r_addr": In(range(depth)), "r_data": Out(shape),
             "w_addr": In(range(depth)), "w_data": In(shape), "w_en": In(1),
@@ -273,6 +281,7 @@ class BankedStore(wiring.Component):
         wd = Signal.like(self.w_data)
         we = Signal()
         m.d.sync += [wa.eq(self.w_addr), wd.eq(self.w_data), we.eq(self.w_en)]
+        self._wa, self._we = wa, we                  # for tests: the write the banks see
         sel1 = Signal(range(nbanks))
         sel2 = Signal(range(nbanks))
         en0 = self.en[0]
@@ -282,7 +291,8 @@ class BankedStore(wiring.Component):
         for k in range(nbanks):
             depth_k = min(bd, self._depth - k * bd)
             en_k = self.en[k * self._en_copies // nbanks]
-            mem = Memory(shape=self._shape, depth=depth_k, init=[])
+            mem = Memory(shape=self._shape, depth=depth_k, init=[],
+                         attrs=None if self._rw_check else {"no_rw_check": 1})
             m.submodules[f"bank{k}"] = mem
             rd = mem.read_port()
             wr = mem.write_port()
@@ -426,7 +436,10 @@ class PcnnEngine(wiring.Component):
         last_step = Pg - 1 + a_start + K     # step at which the last stage holds the last group
         assert a_start + K == pipeline_lag(p)
 
-        m.submodules.store = store = BankedStore(group, Pg)
+        # No read is ever issued at the group whose write lands in that cycle (the sweeps fetch
+        # ahead of the last stage, the output pass reads ahead of the ingest's writes, `wok`):
+        # no read-before-write emulation after the block RAMs (`tests/test_pcnn.py` checks it)
+        m.submodules.store = store = BankedStore(group, Pg, rw_check=False)
         m.submodules.fin = fin = SyncFIFOBuffered(width=depth_in_layout.size, depth=4)
         m.submodules.fout = fout = SyncFIFOBuffered(width=res_group.size, depth=8)
         nrns = []

@@ -1,10 +1,11 @@
 """The ``rtl_*`` side of the ``ref_*`` / ``rtl_*`` pairs: the hardware in Amaranth's simulator,
 frames in, NumPy out (through the same backend and result splitting as ``pcnnpose sim``)."""
 
+import hw.pcnn
 from sim.host import beats_of, split_results
 from sim.pysim import AmaranthSim
 
-__all__ = ["beats_of", "rtl_pcnn_stream", "rtl_pcnn"]
+__all__ = ["beats_of", "rtl_pcnn_stream", "rtl_pcnn", "store_collisions"]
 
 
 def rtl_pcnn_stream(params, depth, first, last, n_frames, **stalls):
@@ -17,3 +18,36 @@ def rtl_pcnn_stream(params, depth, first, last, n_frames, **stalls):
 
 def rtl_pcnn(params, frames, **stalls):
     return rtl_pcnn_stream(params, *beats_of(frames), len(frames), **stalls)
+
+
+def store_collisions(monkeypatch):
+    """Count, per ``hw.pcnn.BankedStore`` elaborated from now on, the cycles in which a read is
+    issued at the address whose write lands then (``w_en`` the cycle before at that address):
+    returns ``(watch, counts)``. Pass ``watch`` to ``AmaranthSim.run``; ``counts`` maps each
+    store, in the order of elaboration, to ``[rw_check, collisions, cycles]``."""
+    stores = []
+    orig = hw.pcnn.BankedStore.elaborate
+
+    def elaborate(self, platform):
+        m = orig(self, platform)
+        stores.append(self)
+        return m
+
+    monkeypatch.setattr(hw.pcnn.BankedStore, "elaborate", elaborate)
+    counts = {}
+
+    def watch(dut):
+        mine = list(stores)
+        stores.clear()
+
+        async def bench(ctx):
+            sigs = [v for s in mine for v in (s.en, s.r_addr, s._wa, s._we)]
+            for k, s in enumerate(mine):
+                counts[k] = [s._rw_check, 0, 0]
+            async for _, _, *v in ctx.tick().sample(*sigs):
+                for k in range(len(mine)):
+                    en, ra, wa, we = v[4 * k:4 * k + 4]
+                    counts[k][2] += 1
+                    counts[k][1] += bool(en & 1 and we and ra == wa)
+        return bench
+    return watch, counts

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from rtl import store_collisions
 from scenes import framed_beats, mover_frames, random_frames, short_mover_frames
 
 from golden.floor import NO_FLOOR
@@ -92,6 +93,30 @@ def test_floor_gate_row_threshold_follows_the_row():
                                                       in_gap=0.3, out_stall=0.3, seed=6)
     check(split_results(out, sums, p), want, p, dp)
     assert seen["cycles"] > 1000 and seen["rows"] == set(range(p.height))
+
+
+def test_reference_store_reads_never_meet_a_landing_write(monkeypatch):
+    """The temporal difference's frame store is built without Yosys' read-before-write
+    emulation (``rw_check=False``), so no read may be issued at the pixel whose write lands
+    in that cycle (nor in the engine's frame store behind it): frames back to back, cut
+    short and too long, every frame a reference one, and stalls. The selection's stores keep
+    the emulation (their reads do meet writes), which shows that the count sees a collision
+    when there is one."""
+    watch, counts = store_collisions(monkeypatch)
+    p, dp = P24, DP.replace(ref_every=1)
+    good = mover_frames(12, 24, 6, 8)
+    n = p.pixels
+    d, f, l = framed_beats([(good[0], n, n - 1), (good[1], 20, 19), (good[2], n, None),
+                            (good[3], n, n - 1), (good[4], 1, 0), (good[5], n, n - 1)])
+    want = detect_stream(d, f, l, p, dp)
+    out, sums, _ = AmaranthSim("detect", p, dp=dp).run(d, f, l, len(want[0]), watch=watch,
+                                                      in_gap=0.2, out_stall=0.3, seed=7)
+    check(split_results(out, sums, p), want, p, dp)
+    # the temporal difference's store and the PCNN engine's
+    unchecked = [(hits, cycles) for rw, hits, cycles in counts.values() if not rw]
+    assert len(unchecked) == 2 and min(c for _, c in unchecked) > 1000
+    assert all(h == 0 for h, _ in unchecked), f"reads issued at a landing write: {unchecked}"
+    assert sum(hits for rw, hits, _ in counts.values() if rw) > 0
 
 
 def test_bad_framing_is_followed():

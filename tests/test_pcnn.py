@@ -3,8 +3,8 @@ engine against golden under input gaps and output stalls."""
 
 import numpy as np
 import pytest
-from rtl import beats_of, rtl_pcnn, rtl_pcnn_stream
-from scenes import edge_frames, random_frames, spiral_frame
+from rtl import beats_of, rtl_pcnn, rtl_pcnn_stream, store_collisions
+from scenes import edge_frames, framed_beats, random_frames, spiral_frame
 
 from golden import pcnn
 from golden.params import DEFAULT, PcnnParams
@@ -377,6 +377,26 @@ def test_output_pass_occupancy_counts_the_fifo_and_reads_in_flight():
                                                   **_stalls("both", 7))
         _check(split_results(out, sums, p), frames, p, "both")
     assert seen["cycles"] > 1000 and seen["full"] > 100 and seen["levels"] == set(range(9))
+
+
+@pytest.mark.parametrize("lanes", [1, 2, 4])
+def test_frame_store_reads_never_meet_a_landing_write(monkeypatch, lanes):
+    """The frame store is built without Yosys' read-before-write emulation (``rw_check=False``:
+    a read at the address of the write landing in that cycle is undefined in the block RAMs),
+    so no read may ever be issued there: every cycle of sweeps, turns, the output pass beside
+    the next frame's ingest, frames cut short and too long, under stalls on every stream."""
+    watch, counts = store_collisions(monkeypatch)
+    p = PcnnParams(width=44, height=7, lanes=lanes)
+    rng = np.random.default_rng(lanes + 10)
+    good = random_frames(rng, 4, p.height, p.width) + [spiral_frame(p.height, p.width)]
+    n = p.pixels
+    d, f, l = framed_beats([(good[0], n, n - 1), (good[1], 30, 29), (good[2], n, None),
+                            (good[3], n, n - 1), (good[4], n, n - 1)])
+    out, sums, _ = AmaranthSim("pcnn", p).run(d, f, l, 5, watch=watch, **_stalls("both", 9))
+    assert len(split_results(out, sums, p)) == 5
+    (rw_check, hits, cycles), = counts.values()
+    assert not rw_check and cycles > 1000
+    assert hits == 0, f"{hits} reads issued at the address of a landing write"
 
 
 def test_engine_capture_waits_for_the_linking_threshold():
