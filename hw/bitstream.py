@@ -40,8 +40,13 @@ def build_bitstream(board="ulx3s-85f", out_dir="build/bitstream", config: ChipCo
         log(f"building {board} bitstream in {out} (Yosys, nextpnr, ecppack; 15-25 min for "
             f"176x144)")
     with using_env(env):
+        # The platform's flow reads the design as RTLIL, whose memory read ports carry their
+        # output register: `memory_nordff` takes it out again so that Yosys' `memory_dff`
+        # merges it back and honours the banks' `no_rw_check` (hw.pcnn.BankedStore), as it
+        # does for the Verilog that `pcnnpose synth` reads (hw.synth): the same memories
+        script = "proc\nmemory_nordff"
         plan = platform.build(Ulx3sChip(config, baud=baud), name=name, build_dir=str(out),
-                              do_build=False,
+                              do_build=False, script_after_read=script,
                               nextpnr_opts=f"--seed {seed} --report report.json")
         try:
             plan.execute_local(str(out))

@@ -135,6 +135,7 @@ class TempDiff(wiring.Component):
         # last writes land during the flush, whose reads are of pixel 0: no read meets a landing
         # write, so no read-before-write emulation (`tests/test_detect_hw.py` checks it)
         m.submodules.store = store = BankedStore(qb, P, rw_check=False)
+        self._store = store                      # for tests
 
         # ---- framing (golden.pcnn.split_stream), the gate, and the advance source
         WAIT, IN, PAD, FLUSH, DRAIN, END, PEND = range(7)
@@ -477,11 +478,17 @@ class Select(wiring.Component):
 
         # E map and person mask: banked with registered bank outputs (a plain memory's block-RAM
         # output through the bank multiplexer was the detection top's slowest path), banks as
-        # deep as one block RAM holds at these widths
-        m.submodules.ebuf = ebuf = BankedStore(2, 2 * P, bank_depth=8192)
-        m.submodules.mask = mask = BankedStore(1, P, bank_depth=16384)
+        # deep as one block RAM holds at these widths. None of the three stores needs Yosys'
+        # read-before-write emulation (`rw_check=False`): a read that meets a landing write is
+        # one whose word is not used, made by a stage that holds no pixel (the E map's and the
+        # mask's while emitting, the cells' while collecting), or a root's cell written in the
+        # last four cycles, which `hist` forwards (`tests/test_detect_hw.py` serves such words
+        # inverted and compares with golden)
+        m.submodules.ebuf = ebuf = BankedStore(2, 2 * P, bank_depth=8192, rw_check=False)
+        m.submodules.mask = mask = BankedStore(1, P, bank_depth=16384, rw_check=False)
         ncell = self.EADV_COPIES - self.EADV_CELLS
-        m.submodules.cells = cells = BankedStore(cell, P, en_copies=ncell)
+        m.submodules.cells = cells = BankedStore(cell, P, en_copies=ncell, rw_check=False)
+        self._stores = (ebuf, mask, cells)       # for tests
         m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
         t_wr = table.write_port()
         t_rd = table.read_port()
@@ -856,7 +863,7 @@ class Detector(wiring.Component):
         m.submodules.diff = diff = TempDiff(p, dp)
         m.submodules.pcnn = eng = PcnnEngine(p)
         m.submodules.select = sel = Select(p, dp, passes=self._passes)
-        self._select, self._diff = sel, diff     # for tests that look inside
+        self._select, self._diff, self._pcnn = sel, diff, eng    # for tests that look inside
         wiring.connect(m, wiring.flipped(self.i), diff.i)
         wiring.connect(m, diff.o, eng.i)
         wiring.connect(m, eng.o, sel.i)

@@ -10,7 +10,7 @@ and update in place; the same sweeps relax segment labels to the smallest pixel 
 segment.
 """
 
-from amaranth.hdl import Array, Cat, Const, Module, Mux, Signal
+from amaranth.hdl import Array, Cat, Const, Module, Mux, Signal, Value
 from amaranth.lib import data, stream, wiring
 from amaranth.lib.fifo import SyncFIFOBuffered
 from amaranth.lib.memory import Memory
@@ -224,6 +224,11 @@ class DelayLine(wiring.Component):
         return m
 
 
+#: Tests only: a :class:`BankedStore` built with ``rw_check=False`` returns the word of a read
+#: issued at the address of a landing write inverted (the block RAMs' is undefined then).
+POISON_COLLISIONS = False
+
+
 class BankedStore(wiring.Component):
     """A frame-sized 1R1W memory built from banks of ``bank_depth`` words, with registered bank
     outputs so that the block RAMs' slow clock-to-output never meets the bank multiplexer in one
@@ -243,7 +248,8 @@ class BankedStore(wiring.Component):
     is undefined then. The banks carry Yosys' ``no_rw_check``, and Yosys maps them without its
     emulation of a read before a write on another port (a register of the write data and a
     multiplexer after every bank output bit, on the way into the bank output registers).
-    The simulators still read the old word; ``tests/test_pcnn.py`` checks the promise.
+    The simulators still read the old word (or, with :data:`POISON_COLLISIONS`, a wrong one:
+    the tests' model of the block RAMs, so that a design that uses such a word fails them).
 
     Members
     -------
@@ -304,8 +310,16 @@ class BankedStore(wiring.Component):
                 wr.en.eq(we & ((wa >> abits) == k)),
             ]
             q = Signal.like(self.r_data, name=f"q{k}")
+            word = rd.data
+            if not self._rw_check and POISON_COLLISIONS:
+                # tests only: the word of a read that met a landing write comes back inverted
+                hit = Signal(name=f"hit{k}")
+                with m.If(en_k):
+                    m.d.sync += hit.eq(we & ((wa >> abits) == k)
+                                       & (rd.addr == (wa[:abits] if nbanks > 1 else wa)))
+                word = Mux(hit, ~Value.cast(rd.data), rd.data)
             with m.If(en_k):
-                m.d.sync += q.eq(rd.data)
+                m.d.sync += q.eq(word)
             outs.append(q)
         out = Signal.like(self.r_data)
         with m.If(en0):
@@ -440,6 +454,7 @@ class PcnnEngine(wiring.Component):
         # ahead of the last stage, the output pass reads ahead of the ingest's writes, `wok`):
         # no read-before-write emulation after the block RAMs (`tests/test_pcnn.py` checks it)
         m.submodules.store = store = BankedStore(group, Pg, rw_check=False)
+        self._store = store                      # for tests
         m.submodules.fin = fin = SyncFIFOBuffered(width=depth_in_layout.size, depth=4)
         m.submodules.fout = fout = SyncFIFOBuffered(width=res_group.size, depth=8)
         nrns = []

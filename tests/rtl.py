@@ -20,11 +20,12 @@ def rtl_pcnn(params, frames, **stalls):
     return rtl_pcnn_stream(params, *beats_of(frames), len(frames), **stalls)
 
 
-def store_collisions(monkeypatch):
+def store_collisions(monkeypatch, poison=False):
     """Count, per ``hw.pcnn.BankedStore`` elaborated from now on, the cycles in which a read is
     issued at the address whose write lands then (``w_en`` the cycle before at that address):
     returns ``(watch, counts)``. Pass ``watch`` to ``AmaranthSim.run``; ``counts`` maps each
-    store, in the order of elaboration, to ``[rw_check, collisions, cycles]``."""
+    store to ``[collisions, cycles]``. ``poison``: the stores built with ``rw_check=False``
+    return such a read's word inverted (``hw.pcnn.POISON_COLLISIONS``)."""
     stores = []
     orig = hw.pcnn.BankedStore.elaborate
 
@@ -34,6 +35,7 @@ def store_collisions(monkeypatch):
         return m
 
     monkeypatch.setattr(hw.pcnn.BankedStore, "elaborate", elaborate)
+    monkeypatch.setattr(hw.pcnn, "POISON_COLLISIONS", poison)
     counts = {}
 
     def watch(dut):
@@ -42,12 +44,12 @@ def store_collisions(monkeypatch):
 
         async def bench(ctx):
             sigs = [v for s in mine for v in (s.en, s.r_addr, s._wa, s._we)]
-            for k, s in enumerate(mine):
-                counts[k] = [s._rw_check, 0, 0]
+            for s in mine:
+                counts[s] = [0, 0]
             async for _, _, *v in ctx.tick().sample(*sigs):
-                for k in range(len(mine)):
+                for k, s in enumerate(mine):
                     en, ra, wa, we = v[4 * k:4 * k + 4]
-                    counts[k][2] += 1
-                    counts[k][1] += bool(en & 1 and we and ra == wa)
+                    counts[s][1] += 1
+                    counts[s][0] += bool(en & 1 and we and ra == wa)
         return bench
     return watch, counts

@@ -95,28 +95,38 @@ def test_floor_gate_row_threshold_follows_the_row():
     assert seen["cycles"] > 1000 and seen["rows"] == set(range(p.height))
 
 
-def test_reference_store_reads_never_meet_a_landing_write(monkeypatch):
-    """The temporal difference's frame store is built without Yosys' read-before-write
-    emulation (``rw_check=False``), so no read may be issued at the pixel whose write lands
-    in that cycle (nor in the engine's frame store behind it): frames back to back, cut
-    short and too long, every frame a reference one, and stalls. The selection's stores keep
-    the emulation (their reads do meet writes), which shows that the count sees a collision
-    when there is one."""
-    watch, counts = store_collisions(monkeypatch)
+def test_stores_without_rw_check_never_use_a_read_at_a_landing_write(monkeypatch):
+    """Every frame-sized store of the detection top is built without Yosys' read-before-write
+    emulation (``rw_check=False``: a read at the address whose write lands in that cycle is
+    undefined in the block RAMs). The temporal difference's and the engine's stores never
+    issue such a read; the selection's do (its stages read whatever address they hold while
+    idle, and the cells' reads of a root written in the last cycles are overridden by its
+    forwarding), and those words must never be used: here they come back inverted
+    (``POISON_COLLISIONS``), and the results must still be golden's. Frames back to back, cut
+    short and too long, every frame a reference one, stalls on every stream."""
+    watch, counts = store_collisions(monkeypatch, poison=True)
     p, dp = P24, DP.replace(ref_every=1)
     good = mover_frames(12, 24, 6, 8)
     n = p.pixels
     d, f, l = framed_beats([(good[0], n, n - 1), (good[1], 20, 19), (good[2], n, None),
                             (good[3], n, n - 1), (good[4], 1, 0), (good[5], n, n - 1)])
     want = detect_stream(d, f, l, p, dp)
-    out, sums, _ = AmaranthSim("detect", p, dp=dp).run(d, f, l, len(want[0]), watch=watch,
+    seen = {}
+
+    def watch_all(dut):
+        seen["never"] = [dut._diff._store, dut._pcnn._store]
+        seen["select"] = list(dut._select._stores)
+        return watch(dut)
+
+    out, sums, _ = AmaranthSim("detect", p, dp=dp).run(d, f, l, len(want[0]), watch=watch_all,
                                                       in_gap=0.2, out_stall=0.3, seed=7)
     check(split_results(out, sums, p), want, p, dp)
-    # the temporal difference's store and the PCNN engine's
-    unchecked = [(hits, cycles) for rw, hits, cycles in counts.values() if not rw]
-    assert len(unchecked) == 2 and min(c for _, c in unchecked) > 1000
-    assert all(h == 0 for h, _ in unchecked), f"reads issued at a landing write: {unchecked}"
-    assert sum(hits for rw, hits, _ in counts.values() if rw) > 0
+    assert len(counts) == 5 and not any(s._rw_check for s in counts)
+    assert min(c for _, c in counts.values()) > 1000
+    never = [counts[s][0] for s in seen["never"]]
+    assert never == [0, 0], f"reads issued at a landing write: {never}"
+    # the poison was served (else the comparison above shows nothing)
+    assert sum(counts[s][0] for s in seen["select"]) > 0
 
 
 def test_bad_framing_is_followed():

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from amaranth.sim import Simulator
+from rtl import store_collisions
 from scenes import framed_beats, mover_frames, random_frames
 from test_detect_hw import DP, P24
 from test_parts_golden import random_model
@@ -174,6 +175,23 @@ def test_scan_move_copies_and_flags_agree_every_cycle(monkeypatch):
     check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
     assert seen["cycles"] > 1000 and seen["moved"] == {0, 1}
     assert seen["full"] > 10 and seen["last"] > 10, seen
+
+
+def test_parts_top_with_reads_at_landing_writes_poisoned(monkeypatch):
+    """The body-part top (the selection's two emit passes, the part stage behind the first)
+    with every read that meets a landing write in a store built without Yosys'
+    read-before-write emulation served inverted (``POISON_COLLISIONS``): the results must
+    still be golden's, and such reads must have been served."""
+    watch, counts = store_collisions(monkeypatch, poison=True)
+    model = random_model(3, np.random.default_rng(5))
+    tables = model.tables(*nominal_focal(P24), P24)
+    frames = mover_frames(12, 24, 6, 9) + random_frames(np.random.default_rng(3), 1, 12, 24)
+    d, f, l = beats_of(frames)
+    out, sums, _ = AmaranthSim("parts", P24, dp=DP, tables=tables).run(
+        d, f, l, len(frames), watch=watch, in_gap=0.2, out_stall=0.4, seed=4)
+    check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
+    assert counts and not any(s._rw_check for s in counts)
+    assert sum(h for h, _ in counts.values()) > 0
 
 
 def test_parts_top_verilator_many_frames_with_stalls():

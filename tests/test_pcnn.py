@@ -379,6 +379,45 @@ def test_output_pass_occupancy_counts_the_fifo_and_reads_in_flight():
     assert seen["cycles"] > 1000 and seen["full"] > 100 and seen["levels"] == set(range(9))
 
 
+@pytest.mark.parametrize("rw_check", [True, False])
+def test_banked_store_read_at_a_landing_write(monkeypatch, rw_check):
+    """A read issued in the cycle its address's write lands (``w_en`` the cycle before) reads
+    the old word, in the simulators. With ``rw_check=False`` the block RAMs' word is undefined
+    then, and with ``POISON_COLLISIONS`` (the tests' model of it) it comes back inverted; a
+    read a cycle later sees the new word, and reads elsewhere are untouched. Two banks."""
+    from amaranth.sim import Simulator
+
+    import hw.pcnn
+    monkeypatch.setattr(hw.pcnn, "POISON_COLLISIONS", True)
+    dut = hw.pcnn.BankedStore(8, 16, bank_depth=8, rw_check=rw_check)
+    got = []
+
+    async def bench(ctx):
+        ctx.set(dut.en, 1)
+        for a in range(16):                     # fill: word a at address a
+            ctx.set(dut.w_addr, a)
+            ctx.set(dut.w_data, a)
+            ctx.set(dut.w_en, 1)
+            await ctx.tick()
+        # the write of 0x55 at 11 is registered in this cycle and lands in the next, when
+        # address 11 is read; then 11 again, then 3 (the other bank)
+        ctx.set(dut.w_addr, 11)
+        ctx.set(dut.w_data, 0x55)
+        await ctx.tick()
+        ctx.set(dut.w_en, 0)
+        for a in (11, 11, 3, 3, 3, 3):
+            ctx.set(dut.r_addr, a)
+            await ctx.tick()
+            got.append(ctx.get(dut.r_data))
+
+    sim = Simulator(dut)
+    sim.add_clock(1e-6)
+    sim.add_testbench(bench)
+    sim.run()
+    # read latency 3: a read set before tick k is in r_data after tick k + 2
+    assert got[2:5] == [11 if rw_check else 11 ^ 0xFF, 0x55, 3]
+
+
 @pytest.mark.parametrize("lanes", [1, 2, 4])
 def test_frame_store_reads_never_meet_a_landing_write(monkeypatch, lanes):
     """The frame store is built without Yosys' read-before-write emulation (``rw_check=False``:
@@ -394,8 +433,8 @@ def test_frame_store_reads_never_meet_a_landing_write(monkeypatch, lanes):
                             (good[3], n, n - 1), (good[4], n, n - 1)])
     out, sums, _ = AmaranthSim("pcnn", p).run(d, f, l, 5, watch=watch, **_stalls("both", 9))
     assert len(split_results(out, sums, p)) == 5
-    (rw_check, hits, cycles), = counts.values()
-    assert not rw_check and cycles > 1000
+    (store, (hits, cycles)), = counts.items()
+    assert not store._rw_check and cycles > 1000
     assert hits == 0, f"{hits} reads issued at the address of a landing write"
 
 
