@@ -78,6 +78,13 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: **88.49 MHz**, seed 3 (estimate 73.28) at weight 40 and an 89 MHz target, the figure below
 #: (``pcnnpose synth --top top --freq 89 --seeds 3 --tmg-ripup --timing-weight 40``, 9 min;
 #: 87.83 at 88; docs/chip.md 6, "Session 39").
+#: Session 40: no read-before-write emulation after the detection stage's frame-sized stores
+#: (``BankedStore(rw_check=False)``), the part stage's scan deciding from registers, the PCNN
+#: output pass's FIFO occupancy a register, TempDiff's next-row threshold looked up a cycle
+#: ahead (netlist ``top-LFE5U-85F-a56e9d0dc6755f99``, 18525 LUTs, 15108 FFs, 195 block RAMs):
+#: **88.21 MHz**, seed 8 (estimate 74.98) at weight 40 and an 89 MHz target, the figure below
+#: (``pcnnpose synth --top top --freq 89 --seeds 8 --tmg-ripup --timing-weight 40``, 8 min;
+#: 87.54 at 88, at 90 routed until stopped; docs/chip.md 6, "Session 40").
 #: ``("pcnn", 2)``: the PCNN engine alone with two lanes, session 36 (netlist
 #: ``pcnn-LFE5U-85F-ddbfe423f0610b4c``): 89.06 MHz, seed 4 at 100 MHz with the rip-up
 #: (``pcnnpose synth --top pcnn --lanes 2 --seeds 4 --tmg-ripup``; seed 2 85.07, seed 1 without
@@ -87,9 +94,10 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: at 100 MHz with the rip-up 86.51, 77.21, stopped at 12 min, 81.88: **86.51**, the figure.
 #: Session 39 changed the engine (lane clamps, frame-done decision; netlist
 #: ``pcnn-LFE5U-85F-2b0b396041cf1d8c``): seed 1 at 100 MHz with the rip-up **83.83**, the figure
-#: (one placement; docs/pcnn.md).
+#: (one placement; docs/pcnn.md). Session 40 changed the engine again (the output pass's
+#: occupancy register, the frame store without read-before-write emulation); not re-measured.
 MEASURED_FMAX_MHZ = {("pcnn", 2): 83.83, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 88.49}
+                     ("top", 2): 75.82, ("top", 4): 88.21}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
