@@ -410,7 +410,7 @@ class Parts(wiring.Component):
         for c, mv in enumerate(moves):
             sc, room = (~n if c >> b & 1 else r for b, (r, n) in enumerate(twins))
             m.d.comb += mv.eq(sc & ~frozen & (~seen | room))
-        self._scan = dict(moves=moves, twins=twins, in_scan=in_scan, state=state,
+        self._scan = dict(moves=moves, twins=twins, in_scan=in_scan, state=state, SCAN=SCAN,
                           last_step=last_step, stepping=stepping, j=j, q_cnt=q_cnt,
                           q_any=q_any, q_room=q_room)        # for tests
         move = moves[self.MOVE_QUEUE]

@@ -158,7 +158,7 @@ def test_scan_move_copies_and_flags_agree_every_cycle(monkeypatch):
                 # at once: a wrong flag can stop the scan for good
                 assert all(r != n for r, n in zip(tw[::2], tw[1::2])), f"cycle {c}: twins {tw}"
                 assert len(set(copies)) == 1, f"cycle {c}: move copies {copies}"
-                assert v["in_scan"] == (v["state"] == 4), f"cycle {c}: {v}"
+                assert v["in_scan"] == (v["state"] == sc["SCAN"]), f"cycle {c}: {v}"
                 assert v["q_any"] == (v["q_cnt"] != 0), f"cycle {c}: {v}"
                 assert v["q_room"] == (v["q_cnt"] != hw.parts.SCAN_QUEUE), f"cycle {c}: {v}"
                 assert v["last_step"] == (v["stepping"] and v["j"] == steps - 1), \
