@@ -95,8 +95,11 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: Session 39 changed the engine (lane clamps, frame-done decision; netlist
 #: ``pcnn-LFE5U-85F-2b0b396041cf1d8c``): seed 1 at 100 MHz with the rip-up **83.83**, the figure
 #: (one placement; docs/pcnn.md). Session 40 changed the engine again (the output pass's
-#: occupancy register, the frame store without read-before-write emulation); not re-measured.
-MEASURED_FMAX_MHZ = {("pcnn", 2): 83.83, ("detect", 2): 72.7, ("parts", 2): 72.1,
+#: occupancy register, the frame store without read-before-write emulation; netlist
+#: ``pcnn-LFE5U-85F-e5efe56915b21018``, 3991 LUTs, 3819 FFs): seeds 1 and 2 at 100 MHz with the
+#: rip-up 97.31 and **99.83**, the figure (``pcnnpose synth --top pcnn --lanes 2 --seeds 1,2
+#: --tmg-ripup``, 5 min); seed 2 at 102 96.73, seed 3 at 102 failed to route the clock.
+MEASURED_FMAX_MHZ = {("pcnn", 2): 99.83, ("detect", 2): 72.7, ("parts", 2): 72.1,
                      ("top", 2): 75.82, ("top", 4): 88.21}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
