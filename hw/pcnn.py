@@ -315,8 +315,7 @@ class BankedStore(wiring.Component):
                 # tests only: the word of a read that met a landing write comes back inverted
                 hit = Signal(name=f"hit{k}")
                 with m.If(en_k):
-                    m.d.sync += hit.eq(we & ((wa >> abits) == k)
-                                       & (rd.addr == (wa[:abits] if nbanks > 1 else wa)))
+                    m.d.sync += hit.eq(wr.en & (rd.addr == wr.addr))
                 word = Mux(hit, ~Value.cast(rd.data), rd.data)
             with m.If(en_k):
                 m.d.sync += q.eq(word)
