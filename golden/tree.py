@@ -233,14 +233,16 @@ def classify(depth, mask, tables: Tables, params: PcnnParams = DEFAULT, bucket=N
     return PartsResult(part, weight, leaf, k, int(roi.sum()), int(n.sum()))
 
 
-#: The part stage's fixed cycles per frame: after the last table entry, 4 to drain the build
-#: pipeline and 1 to leave it, 8 divider steps, 1 to load the scale's ROM bases, 1 to find the
-#: scan done.
-FRAME_CYCLES = 15
-#: A ROI pixel's results (geometry ROM, corners, table reads, box sum, the quantisers'
-#: differences, their compares, leaf ROM, into the output FIFO) arrive this many cycles after
-#: its last read step. (12 before session 16 split the differences from their compares.)
-PIPE_CYCLES = 13
+#: The part stage's fixed cycles per frame: after the last table entry, 5 to drain the build
+#: pipeline (the table's read latency) and 1 to leave it, 8 divider steps, 1 to load the
+#: scale's ROM bases, 1 to find the scan done. (15 before session 41 registered the table's
+#: bank multiplexer in two levels.)
+FRAME_CYCLES = 16
+#: A ROI pixel's results (geometry ROM, corners, table reads, the box's two differences, its
+#: sum, the quantisers' differences, their compares, leaf ROM, into the output FIFO) arrive
+#: this many cycles after its last read step. (12 before session 16 split the differences from
+#: their compares, 13 before session 41 split the box sum and added a table read stage.)
+PIPE_CYCLES = 15
 #: The ROI map's read pipeline: a pixel's bit is decided three cycles after its read is
 #: issued, so the scan's first pixel is decided in its fourth cycle.
 READ_AHEAD = 3

@@ -29,7 +29,7 @@ from .layouts import (
     pcnn_out_layout,
     pcnn_summary_layout,
 )
-from .pcnn import BankedStore, DelayLine, PcnnEngine, check_params
+from .pcnn import BankedStore, DelayLine, PcnnEngine, check_params, unchecked_memory
 
 __all__ = ["TempDiff", "Select", "Detector", "check_detect", "flush_cycles"]
 
@@ -489,9 +489,10 @@ class Select(wiring.Component):
         ncell = self.EADV_COPIES - self.EADV_CELLS
         m.submodules.cells = cells = BankedStore(cell, P, en_copies=ncell, rw_check=False)
         self._stores = (ebuf, mask, cells)       # for tests
-        m.submodules.table = table = Memory(shape=entry, depth=dp.max_segments, init=[])
-        t_wr = table.write_port()
-        t_rd = table.read_port()
+        # without Yosys' read-before-write emulation: a read at the entry written in that
+        # cycle (the pixel two ahead's) is overridden by S5's forwarding (`f2`), and the emit
+        # passes read while nothing writes
+        t_rd, t_wr, t_data = unchecked_memory(m, "table", entry, dp.max_segments)
         m.submodules.roots = roots = Memory(shape=p.seg_bits, depth=dp.max_segments, init=[])
         r_wr = roots.write_port()
         r_rd = roots.read_port()
@@ -630,7 +631,7 @@ class Select(wiring.Component):
         tall5 = Signal()
         m.d.sync += tall5.eq(tall4)
         m.d.sync += [v5.eq(v4), upd5.eq(upd4), root5.eq(root4), cid5.eq(cid4),
-                     near5.eq(near4), gone5.eq(gone4), pm5.eq(pm4), old5.eq(t_rd.data),
+                     near5.eq(near4), gone5.eq(gone4), pm5.eq(pm4), old5.eq(t_data),
                      f1.eq(upd5 & (cid5 == cid4)), f2.eq(w1_v & (w1_a == cid4)),
                      w1_v.eq(upd5), w1_a.eq(cid5), w1_d.eq(new), w2_v.eq(w1_v), w2_d.eq(w1_d)]
         old = entry(Mux(f1, w1_d, Mux(f2, w2_d, old5)))
@@ -719,7 +720,7 @@ class Select(wiring.Component):
         with m.If(eadvs[self.EADV_E5]):
             m.d.sync += [e5_v.eq(e4_v), e5_i.eq(e4_i), e5_t.eq(e4_t), e5_s.eq(e4_s),
                          e5_none.eq(e4_none),
-                         e5_root.eq(r_rd.data), got.eq(t_rd.data)]
+                         e5_root.eq(r_rd.data), got.eq(t_data)]
         # a numbered segment's firing time from its entry (the tables matter only for those)
         lo = Array([Const(v, cb + 1) for v in lo_tab])[got.t]
         hi = Array([Const(v, 17) for v in hi_tab])[got.t]

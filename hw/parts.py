@@ -49,7 +49,7 @@ from .layouts import (
     parts_summary_layout,
     parts_top_summary_layout,
 )
-from .pcnn import check_params
+from .pcnn import check_params, unchecked_memory
 from .streams import SkidBuffer
 
 __all__ = ["SatStore", "Parts", "Merge", "PartsTop", "check_tables", "sat_bits",
@@ -86,10 +86,10 @@ def check_tables(component, params, tables):
 class SatStore(wiring.Component):
     """A frame-sized table in banks of ``bank_depth`` words with four read ports: port A reads
     or writes (a write goes to every copy), ports B, C and D read. All reads have latency
-    :attr:`LATENCY` (address, block RAM, bank output and bank multiplexer registered); a write
-    presented in cycle c is visible to reads presented from cycle c + 1 on. Port C's data is
-    undefined after a cycle that writes (the write takes that port's address in the block
-    RAM); ports A, B and D read normally meanwhile.
+    :attr:`LATENCY` (address, block RAM, bank output and the bank multiplexer's two levels
+    registered); a write presented in cycle c is visible to reads presented from cycle c + 1
+    on. Port C's data is undefined after a cycle that writes (the write takes that port's
+    address in the block RAM); ports A, B and D read normally meanwhile.
 
     Four reads need two copies of each bank, each a true-dual-port block RAM with one port
     that reads or writes and one that reads. Yosys's memory mapping (0.70) does not fold a
@@ -107,7 +107,7 @@ class SatStore(wiring.Component):
     b_data, c_data, d_data : Out
     """
 
-    LATENCY = 4
+    LATENCY = 5
     PORTS = "abcd"
 
     def __init__(self, width, depth, bank_depth=2048):
@@ -161,12 +161,30 @@ class SatStore(wiring.Component):
                     m.d.sync += outs[n].eq(rp.data)
             for n in self.PORTS:
                 q[n].append(outs[n])
+        # the bank multiplexer in two registered levels, groups of 4 banks and then the group:
+        # one 13-way multiplexer from block RAMs spread over the die into one register was
+        # among the chip's slowest endpoints (docs/chip.md 6)
+        ngroups = (nbanks + 3) // 4
         for n in self.PORTS:
+            s3 = Signal(range(ngroups), name=f"s{n}3")
+            m.d.sync += s3.eq(sel[n] >> 2)
+            grp = []
+            for j in range(ngroups):
+                gj = Signal(w, name=f"g{n}{j}")
+                banks = q[n][4 * j:4 * j + 4]
+                if len(banks) == 1:
+                    m.d.sync += gj.eq(banks[0])
+                else:
+                    with m.Switch(sel[n][:2]):
+                        for k, qk in enumerate(banks):
+                            with m.Case(k):
+                                m.d.sync += gj.eq(qk)
+                grp.append(gj)
             o = Signal(w, name=f"o{n}")
-            with m.Switch(sel[n]):
-                for k, qk in enumerate(q[n]):
-                    with m.Case(k):
-                        m.d.sync += o.eq(qk)
+            if ngroups == 1:
+                m.d.sync += o.eq(grp[0])
+            else:
+                m.d.sync += o.eq(Array(grp)[s3])
             m.d.comb += getattr(self, f"{n}_data").eq(o)
         return m
 
@@ -265,9 +283,9 @@ class Parts(wiring.Component):
 
         # ---- memories
         m.submodules.sat = sat = SatStore(SB, P)
-        m.submodules.roi = roi_mem = Memory(shape=1, depth=P, init=[])
-        roi_wr = roi_mem.write_port()
-        roi_rd = roi_mem.read_port()
+        # without Yosys' read-before-write emulation: the build writes it while the scan's
+        # read pipeline holds still, and the scan reads it after the build
+        roi_rd, roi_wr, roi_data = unchecked_memory(m, "roi", 1, P)
         geom_init = []
         for k in range(SCALES):
             geom_init.append({"x0": -1, "x1": 0, "y0w": -W, "y1w": 0, "area": 1})
@@ -338,7 +356,7 @@ class Parts(wiring.Component):
         m.d.comb += [roi_wr.addr.eq(bi), roi_wr.data.eq(is_roi), roi_wr.en.eq(fire)]
 
         # ---- classify: sequencer, I0 (step) .. I1 (geometry) .. I2 (corners) .. +LATENCY
-        # (corner data) .. (box sum) .. (compare) .. (leaf read) .. FIFO
+        # (corner data) .. (differences) .. (box sum) .. (compare) .. (leaf read) .. FIFO
         bucket = Signal(range(SCALES))
         gbase = Signal(range(SCALES * NB))
         tbase = Signal(range(SCALES * L))
@@ -455,7 +473,7 @@ class Parts(wiring.Component):
         with m.If(moves[self.MOVE_PIPE]):
             m.d.sync += [qx.eq(r2x), qy.eq(r2y), qv.eq(r2v), qbit.eq(r2bit),
                          r2x.eq(rx), r2y.eq(ry), r2v.eq(rv),
-                         r2bit.eq(roi_rd.data)]
+                         r2bit.eq(roi_data)]
         with m.If(moves[self.MOVE_SCAN]):
             with m.If(~scan_done):
                 m.d.sync += [rx.eq(sx), ry.eq(sy), ra.eq(sa), rv.eq(1)]
@@ -522,18 +540,24 @@ class Parts(wiring.Component):
             m.d.sync += [st[n].eq(src[n]) for n in st]
             src = st
         d = dl[-1]
-        # box sum: (A - B) - (C - D), a corner outside the frame (row or column -1) reads 0
+        # box sum: (A - B) - (C - D), a corner outside the frame (row or column -1) reads 0;
+        # the two differences registered (S6) before their difference (S7): both carry chains
+        # in one cycle after the table's outputs were among the chip's slowest paths
         cv = {n: Mux(d["z"][k], 0, getattr(sat, f"{n}_data")) for k, n in enumerate("abcd")}
-        right, left = Signal(signed(SB + 1)), Signal(signed(SB + 1))
-        m.d.comb += [right.eq(cv["a"] - cv["b"]), left.eq(cv["c"] - cv["d"])]
+        s6 = dict(v=Signal(name="s6_v"), box=Signal(range(NB), name="s6_box"),
+                  area=Signal(gl["area"].shape, name="s6_area"),
+                  right=Signal(signed(SB + 1), name="s6_right"),
+                  left=Signal(signed(SB + 1), name="s6_left"))
+        m.d.sync += [s6["v"].eq(d["v"]), s6["box"].eq(d["box"]), s6["area"].eq(d["area"]),
+                     s6["right"].eq(cv["a"] - cv["b"]), s6["left"].eq(cv["c"] - cv["d"])]
         s7 = dict(v=Signal(), box=Signal(range(NB)), area=Signal(gl["area"].shape),
                   n=Signal(signed(SB + 2)))
-        m.d.sync += [s7["v"].eq(d["v"]), s7["box"].eq(d["box"]),
-                     s7["area"].eq(d["area"]), s7["n"].eq(right - left)]
+        m.d.sync += [s7["v"].eq(s6["v"]), s7["box"].eq(s6["box"]),
+                     s7["area"].eq(s6["area"]), s7["n"].eq(s6["right"] - s6["left"])]
         # box result: the pixel's nearness (box 0), or a bin's sum with its layer's thresholds
-        # the layer's thresholds: read with the box's last corner data (D), registered at S7
+        # the layer's thresholds: read with the box's differences (S6), registered at S7
         lay_d = Signal(range(L))
-        m.d.comb += [lay_d.eq((d["box"] - 1) >> 1), t_rd.addr.eq(tbase + lay_d)]
+        m.d.comb += [lay_d.eq((s6["box"] - 1) >> 1), t_rd.addr.eq(tbase + lay_d)]
         ta = Signal(thr_l)
         m.d.sync += ta.eq(t_rd.data)
         nx = Signal(8)

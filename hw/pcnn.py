@@ -179,9 +179,14 @@ class Neuron(wiring.Component):
 class DelayLine(wiring.Component):
     """A fixed delay of ``length`` advances, with a clock enable.
 
-    ``o`` equals the ``i`` of ``length`` enabled cycles ago. Lengths up to 3 are registers;
-    longer ones are a ``length - 2`` deep memory (read-before-write, one cycle read latency)
-    followed by a register, so a block RAM's slow clock-to-output ends at a flip-flop.
+    ``o`` equals the ``i`` of ``length`` enabled cycles ago. Lengths up to 3 are registers.
+    Longer ones keep ``length - 2`` words in a memory and register its word twice: up to
+    :attr:`BANKED_DEPTH` words, in banks of 16 (LUT RAM, read without a clock) whose words are
+    registered before the bank multiplexer and again after it, so that neither the LUT RAM's
+    read nor the multiplexer meets the other in one cycle (the PCNN engine's line buffers,
+    whose read through a 3-way multiplexer was among the chip's slowest paths); deeper ones
+    in one memory read with a clock (a block RAM: its slow clock-to-output ends at a
+    flip-flop) and a register.
 
     Members
     -------
@@ -189,6 +194,9 @@ class DelayLine(wiring.Component):
     i : In(shape)
     o : Out(shape)
     """
+
+    #: The deepest memory built in banks of 16 words.
+    BANKED_DEPTH = 128
 
     def __init__(self, shape, length):
         if not isinstance(length, int) or length < 0:
@@ -208,25 +216,82 @@ class DelayLine(wiring.Component):
                     m.d.sync += r.eq(prev)
                 prev = r
             m.d.comb += self.o.eq(prev)
-        else:
-            m.submodules.mem = mem = Memory(shape=self._shape, depth=n - 2, init=[])
+            return m
+        depth = n - 2
+        ptr = Signal(range(depth))
+        out = Signal.like(self.i)
+        m.d.comb += self.o.eq(out)
+        with m.If(self.en):
+            m.d.sync += ptr.eq(Mux(ptr == depth - 1, 0, ptr + 1))
+        if depth > self.BANKED_DEPTH:
+            m.submodules.mem = mem = Memory(shape=self._shape, depth=depth, init=[])
             wr = mem.write_port()
             rd = mem.read_port()
-            ptr = Signal(range(n - 2))
-            out = Signal.like(self.i)
-            m.d.comb += [
-                wr.addr.eq(ptr), wr.data.eq(self.i), wr.en.eq(self.en),
-                rd.addr.eq(ptr), rd.en.eq(self.en),
-                self.o.eq(out),
-            ]
+            m.d.comb += [wr.addr.eq(ptr), wr.data.eq(self.i), wr.en.eq(self.en),
+                         rd.addr.eq(ptr), rd.en.eq(self.en)]
             with m.If(self.en):
-                m.d.sync += [ptr.eq(Mux(ptr == n - 3, 0, ptr + 1)), out.eq(rd.data)]
+                m.d.sync += out.eq(rd.data)
+            return m
+        # each bank's word at the pointer (the old one: a write lands at the clock edge) is
+        # registered with the pointer's bank, then the bank's word is selected into `out`
+        nbanks = (depth + 15) // 16
+        lo = ptr[:4]
+        hi = ptr[4:]
+        hi_d = Signal(range(nbanks))     # the bank of the words in `q*`
+        qs = []
+        for k in range(nbanks):
+            mem = Memory(shape=self._shape, depth=16, init=[])
+            m.submodules[f"bank{k}"] = mem
+            wr = mem.write_port()
+            rd = mem.read_port(domain="comb")
+            q = Signal.like(self.i, name=f"q{k}")
+            m.d.comb += [wr.addr.eq(lo), wr.data.eq(self.i),
+                         wr.en.eq(self.en & (hi == k) if nbanks > 1 else self.en),
+                         rd.addr.eq(lo)]
+            with m.If(self.en):
+                m.d.sync += q.eq(rd.data)
+            qs.append(q)
+        with m.If(self.en):
+            if nbanks > 1:
+                m.d.sync += [hi_d.eq(hi), out.eq(Array(qs)[hi_d])]
+            else:
+                m.d.sync += out.eq(qs[0])
         return m
 
 
-#: Tests only: a :class:`BankedStore` built with ``rw_check=False`` returns the word of a read
-#: issued at the address of a landing write inverted (the block RAMs' is undefined then).
+#: Tests only: a :class:`BankedStore` built with ``rw_check=False`` (or an
+#: :func:`unchecked_memory`) returns the word of a read issued at the address of a landing
+#: write inverted (the block RAMs' is undefined then).
 POISON_COLLISIONS = False
+#: Tests only: a list, or None. Every :func:`unchecked_memory` elaborated appends its
+#: ``(name, read port, write port)`` to it.
+UNCHECKED_MEMORIES = None
+
+
+def collision_word(m, rd, wr, name):
+    """The data of the memory read port ``rd``; with :data:`POISON_COLLISIONS` (tests only),
+    inverted after a read issued at the address that the write port ``wr`` writes in that
+    cycle: the tests' model of a block RAM built without Yosys' read-before-write emulation,
+    whose word is undefined then."""
+    if not POISON_COLLISIONS:
+        return rd.data
+    hit = Signal(name=f"{name}_hit")
+    with m.If(rd.en):
+        m.d.sync += hit.eq(wr.en & (rd.addr == wr.addr))
+    return Mux(hit, ~Value.cast(rd.data), rd.data)
+
+
+def unchecked_memory(m, name, shape, depth):
+    """A memory with one synchronous read port and one write port, built without Yosys'
+    read-before-write emulation (the attribute ``no_rw_check``; see :class:`BankedStore`): the
+    user promises never to use the word of a read issued at the address written in that cycle.
+    Returns ``(rd, wr, data)``: the ports, and the read data to use (:func:`collision_word`)."""
+    mem = Memory(shape=shape, depth=depth, init=[], attrs={"no_rw_check": 1})
+    m.submodules[name] = mem
+    rd, wr = mem.read_port(), mem.write_port()
+    if UNCHECKED_MEMORIES is not None:
+        UNCHECKED_MEMORIES.append((name, rd, wr))
+    return rd, wr, collision_word(m, rd, wr, name)
 
 
 class BankedStore(wiring.Component):
@@ -310,13 +375,7 @@ class BankedStore(wiring.Component):
                 wr.en.eq(we & ((wa >> abits) == k)),
             ]
             q = Signal.like(self.r_data, name=f"q{k}")
-            word = rd.data
-            if not self._rw_check and POISON_COLLISIONS:
-                # tests only: the word of a read that met a landing write comes back inverted
-                hit = Signal(name=f"hit{k}")
-                with m.If(en_k):
-                    m.d.sync += hit.eq(wr.en & (rd.addr == wr.addr))
-                word = Mux(hit, ~Value.cast(rd.data), rd.data)
+            word = rd.data if self._rw_check else collision_word(m, rd, wr, f"bank{k}")
             with m.If(en_k):
                 m.d.sync += q.eq(word)
             outs.append(q)
@@ -564,6 +623,11 @@ class PcnnEngine(wiring.Component):
         fill = ended | (started & fin.r_rdy & head.first)
         in_depth = Mux(fill, 0, head.depth)
         pix_s = stimulus_of(in_depth, p)
+        # the ingest's group slots: the lane's slot takes every cycle's pixel (INGEST, below)
+        with m.Switch(lane):
+            for k in range(N - 1):
+                with m.Case(k):
+                    m.d.sync += hold_s[8 * k:8 * k + 8].eq(pix_s)
         in_s1 = Signal(8 * N)
         in_s2 = Signal(8 * N)
         in_t2 = Signal(tb * N)
@@ -884,13 +948,16 @@ class PcnnEngine(wiring.Component):
                                  a_final.eq(apos == P - 2)]
                     with m.If(a_final):
                         m.d.sync += a_more.eq(0)
-                    with m.Switch(lane):
-                        for k in range(N - 1):
-                            with m.Case(k):
-                                m.d.sync += hold_s[8 * k:8 * k + 8].eq(pix_s)
                     with m.If(closing):
-                        m.d.sync += [pq_s.eq(Cat(hold_s[:8 * (N - 1)], pix_s)),
-                                     pq_valid.eq(1)]
+                        m.d.sync += pq_valid.eq(1)
+                # The group's stimuli are written without `have` in their enables (its logic
+                # from the input handshake into their ~70 clock enables was among the chip's
+                # slowest paths): the lane's slot takes the pixel every cycle, and keeps the one
+                # of the cycle that moved the lane on; the queue takes the assembled group
+                # whenever it is free (or freed), and so holds the one of the cycle that set
+                # `pq_valid` until the sweep consumes it.
+                with m.If(~pq_valid | consume):
+                    m.d.sync += pq_s.eq(Cat(hold_s[:8 * (N - 1)], pix_s))
                 with m.If(take):
                     m.d.sync += started.eq(1)
                     with m.If(head.last):

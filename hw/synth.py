@@ -151,14 +151,19 @@ MAX_PORT_BITS = 300
 
 
 def _shell_class():
-    from amaranth.hdl import Array, Const, Module, Signal, Value
+    from amaranth.hdl import Array, Module, Signal, Value
     from amaranth.lib import wiring
     from amaranth.lib.wiring import In, Out
 
     class SummaryShell(wiring.Component):
         """``top`` with its summary stream read out as 32-bit words: ``sum_valid``,
-        ``sum_ready``, ``sum_sel`` (word index) and ``sum_word`` (that word, two clocks after
-        ``sum_sel``)."""
+        ``sum_ready``, ``sum_sel`` (word index) and ``sum_word`` (that word, :attr:`LATENCY`
+        clocks after ``sum_sel``: ``sum_sel`` registered, then the three levels of the word
+        select)."""
+
+        #: Clock edges from ``sum_sel`` to its word on ``sum_word``.
+        LATENCY = 4
+        LEVELS = 3
 
         def __init__(self, top):
             self._top = top
@@ -176,18 +181,31 @@ def _shell_class():
             wiring.connect(m, wiring.flipped(self.i), top.i)
             wiring.connect(m, top.o, wiring.flipped(self.o))
             flat = Value.cast(top.summary.payload)
-            n_groups = (self._words + 7) // 8
             words = [flat[32 * k:32 * (k + 1)] for k in range(self._words)]
-            words += [Const(0, 32)] * (8 * n_groups - self._words)
-            # registered and split in two levels (groups of 8 words, then the group): a
-            # combinational word select from pins across ~2000 summary bits did not route
+            # registered and split in three levels of 4-way selects (then the rest): a
+            # combinational word select from pins across ~2000 summary bits did not route, and
+            # with two levels of 8 the first level's were among the chip's slowest paths
             sel = Signal.like(self.sum_sel)
-            sel2 = Signal.like(self.sum_sel)
-            groups = [Signal(32, name=f"sum_group{g}") for g in range(n_groups)]
-            m.d.sync += [sel.eq(self.sum_sel), sel2.eq(sel)]
-            for g in range(n_groups):
-                m.d.sync += groups[g].eq(Array(words[8 * g:8 * g + 8])[sel[:3]])
-            m.d.sync += self.sum_word.eq(Array(groups)[sel2[3:]])
+            m.d.sync += sel.eq(self.sum_sel)
+            for lv in range(self.LEVELS):
+                last = lv == self.LEVELS - 1
+                size = len(words) if last else 4
+                bits = sel[2 * lv:] if last else sel[2 * lv:2 * lv + 2]
+                nxt = []
+                for g in range(0, len(words), size):
+                    part = words[g:g + size]
+                    r = (self.sum_word if last
+                         else Signal(32, name=f"sum_l{lv}_{g // size}"))
+                    if len(part) == 1 or len(bits) == 0:
+                        m.d.sync += r.eq(part[0])
+                    else:
+                        m.d.sync += r.eq(Array(part)[bits])
+                    nxt.append(r)
+                words = nxt
+                if not last:
+                    nsel = Signal.like(sel, name=f"sum_sel{lv + 1}")
+                    m.d.sync += nsel.eq(sel)
+                    sel = nsel
             m.d.comb += [self.sum_valid.eq(top.summary.valid),
                          top.summary.ready.eq(self.sum_ready)]
             return m

@@ -1,4 +1,5 @@
-"""DelayLine: a delay of exactly `length` enabled cycles, registers or memory."""
+"""DelayLine: a delay of exactly `length` enabled cycles: registers, LUT RAM banks of 16 words
+(one bank, several, a part-filled last one), or one memory beyond ``BANKED_DEPTH``."""
 
 import pytest
 from amaranth.hdl import Module, Signal
@@ -7,14 +8,14 @@ from amaranth.sim import Simulator
 from hw.pcnn import DelayLine
 
 
-@pytest.mark.parametrize("length", [0, 1, 2, 3, 4, 5, 9])
+@pytest.mark.parametrize("length", [0, 1, 2, 3, 4, 5, 9, 18, 19, 42, 130, 131, 200])
 def test_delay_is_exact_under_enable(length):
     dut = DelayLine(8, length)
     seen = []
 
     async def bench(ctx):
         value = 0
-        for cycle in range(60):
+        for cycle in range(3 * length + 60):
             en = cycle % 3 != 1            # one idle cycle in three
             ctx.set(dut.en, en)
             ctx.set(dut.i, value)

@@ -96,14 +96,15 @@ def test_floor_gate_row_threshold_follows_the_row():
 
 
 def test_stores_without_rw_check_never_use_a_read_at_a_landing_write(monkeypatch):
-    """Every frame-sized store of the detection top is built without Yosys' read-before-write
-    emulation (``rw_check=False``: a read at the address whose write lands in that cycle is
-    undefined in the block RAMs). The temporal difference's and the engine's stores never
-    issue such a read; the selection's do (its stages read whatever address they hold while
-    idle, and the cells' reads of a root written in the last cycles are overridden by its
-    forwarding), and those words must never be used: here they come back inverted
-    (``POISON_COLLISIONS``), and the results must still be golden's. Frames back to back, cut
-    short and too long, every frame a reference one, stalls on every stream."""
+    """Every frame-sized store of the detection top, and the selection's segment table, is
+    built without Yosys' read-before-write emulation (``rw_check=False``, ``unchecked_memory``:
+    a read at the address whose write lands in that cycle is undefined in the block RAMs).
+    The temporal difference's and the engine's stores never issue such a read; the
+    selection's do (its stages read whatever address they hold while idle, and the reads of a
+    cell or table entry written in the last cycles are overridden by its forwarding), and
+    those words must never be used: here they come back inverted (``POISON_COLLISIONS``), and
+    the results must still be golden's. Frames back to back, cut short and too long, every
+    frame a reference one, stalls on every stream."""
     watch, counts = store_collisions(monkeypatch, poison=True)
     p, dp = P24, DP.replace(ref_every=1)
     good = mover_frames(12, 24, 6, 8)
@@ -121,12 +122,16 @@ def test_stores_without_rw_check_never_use_a_read_at_a_landing_write(monkeypatch
     out, sums, _ = AmaranthSim("detect", p, dp=dp).run(d, f, l, len(want[0]), watch=watch_all,
                                                       in_gap=0.2, out_stall=0.3, seed=7)
     check(split_results(out, sums, p), want, p, dp)
-    assert len(counts) == 5 and not any(s._rw_check for s in counts)
+    stores = [s for s in counts if not isinstance(s, str)]
+    assert len(stores) == 5 and not any(s._rw_check for s in stores)
+    assert sorted(set(counts) - set(stores)) == ["table"]
     assert min(c for _, c in counts.values()) > 1000
     never = [counts[s][0] for s in seen["never"]]
     assert never == [0, 0], f"reads issued at a landing write: {never}"
-    # the poison was served (else the comparison above shows nothing)
+    # the poison was served (else the comparison above shows nothing): in the stores, and in
+    # the segment table (a pixel two behind one of its segment reads the entry being written)
     assert sum(counts[s][0] for s in seen["select"]) > 0
+    assert counts["table"][0] > 100
 
 
 def test_bad_framing_is_followed():

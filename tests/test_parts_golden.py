@@ -243,7 +243,7 @@ def test_parts_cycles_counts_the_schedule():
     (sparse, dense, runs and gaps) at several step counts, where the queue's depth shows."""
     res = classify(np.zeros((144, 176), np.uint16), np.zeros((144, 176), bool),
                    Model.load().tables(*nominal_focal()))
-    assert res.bucket is None and parts_cycles(res, 6) == DEFAULT.pixels + 15
+    assert res.bucket is None and parts_cycles(res, 6) == DEFAULT.pixels + 16
     s = 13
     assert scan_cycles([1], s) == READ_AHEAD + 2 + s + PIPE_CYCLES - 1
     assert scan_cycles([1] * 50, s) == READ_AHEAD + 2 + 50 * s + PIPE_CYCLES - 1

@@ -179,8 +179,9 @@ def test_scan_move_copies_and_flags_agree_every_cycle(monkeypatch):
 
 def test_parts_top_with_reads_at_landing_writes_poisoned(monkeypatch):
     """The body-part top (the selection's two emit passes, the part stage behind the first)
-    with every read that meets a landing write in a store built without Yosys'
-    read-before-write emulation served inverted (``POISON_COLLISIONS``): the results must
+    with every read that meets a landing write in a store or memory built without Yosys'
+    read-before-write emulation (the selection's segment table, the part stage's ROI map)
+    served inverted (``POISON_COLLISIONS``): the results must
     still be golden's, and such reads must have been served."""
     watch, counts = store_collisions(monkeypatch, poison=True)
     model = random_model(3, np.random.default_rng(5))
@@ -190,8 +191,12 @@ def test_parts_top_with_reads_at_landing_writes_poisoned(monkeypatch):
     out, sums, _ = AmaranthSim("parts", P24, dp=DP, tables=tables).run(
         d, f, l, len(frames), watch=watch, in_gap=0.2, out_stall=0.4, seed=4)
     check(split_results(out, sums, P24), d, f, l, P24, DP, tables)
-    assert counts and not any(s._rw_check for s in counts)
+    stores = [s for s in counts if not isinstance(s, str)]
+    assert stores and not any(s._rw_check for s in stores)
+    assert sorted(set(counts) - set(stores)) == ["roi", "table"]
     assert sum(h for h, _ in counts.values()) > 0
+    # the ROI map: the build writes it where the scan's idle read address points
+    assert counts["roi"][0] > 0
 
 
 def test_parts_top_verilator_many_frames_with_stalls():
@@ -375,6 +380,10 @@ module tb;
   initial begin
     $readmemh("prog.hex", prog);
     f = $fopen("out.txt", "w");
+    // a reset pulse before the first clock: an event on every combinational block's input
+    // (Icarus evaluates a block from Yosys' Verilog only when an input changes)
+    rst = 1;
+    #1 rst = 0;
     for (k = 0; k < {n}; k = k + 1) begin
       #1 $fwrite(f, "%0d %0d %0d %0d\\n", qa, qb, qc, qd);
       #4 clk = 1;

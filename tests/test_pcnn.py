@@ -418,6 +418,45 @@ def test_banked_store_read_at_a_landing_write(monkeypatch, rw_check):
     assert got[2:5] == [11 if rw_check else 11 ^ 0xFF, 0x55, 3]
 
 
+def test_unchecked_memory_read_at_a_write(monkeypatch):
+    """``unchecked_memory``: a read issued in the cycle its address is written reads the old
+    word in the simulators, and with ``POISON_COLLISIONS`` (the block RAMs' undefined word)
+    that word inverted; a read a cycle later sees the new word, reads elsewhere and reads
+    while the read port is disabled are untouched. The memory carries ``no_rw_check``."""
+    from amaranth.hdl import Module
+    from amaranth.sim import Simulator
+
+    import hw.pcnn
+    monkeypatch.setattr(hw.pcnn, "POISON_COLLISIONS", True)
+    m = Module()
+    rd, wr, data = hw.pcnn.unchecked_memory(m, "mem", 8, 16)
+    assert m.submodules.mem.attrs["no_rw_check"] == 1
+    got = []
+
+    async def bench(ctx):
+        for a in range(16):                     # fill: word a at address a
+            ctx.set(wr.addr, a)
+            ctx.set(wr.data, a)
+            ctx.set(wr.en, 1)
+            await ctx.tick()
+        # read 5 while 5 is written, then 5 again; 9 while 5 is written; 5 with the read
+        # port disabled while 5 is written (the word read before stays)
+        for ra, wa, wen, ren in ((5, 5, 1, 1), (5, 0, 0, 1), (9, 5, 1, 1), (5, 5, 1, 0)):
+            ctx.set(rd.addr, ra)
+            ctx.set(rd.en, ren)
+            ctx.set(wr.addr, wa)
+            ctx.set(wr.data, 0x40 + wa)
+            ctx.set(wr.en, wen)
+            await ctx.tick()
+            got.append(ctx.get(data))
+
+    sim = Simulator(m)
+    sim.add_clock(1e-6)
+    sim.add_testbench(bench)
+    sim.run()
+    assert got == [5 ^ 0xFF, 0x45, 9, 9]
+
+
 @pytest.mark.parametrize("lanes", [1, 2, 4])
 def test_frame_store_reads_never_meet_a_landing_write(monkeypatch, lanes):
     """The frame store is built without Yosys' read-before-write emulation (``rw_check=False``:

@@ -1,5 +1,5 @@
-"""SummaryShell (hw/synth.py): every 32-bit word of a wide summary reaches ``sum_word``, two
-clocks after its ``sum_sel``, and the streams pass through."""
+"""SummaryShell (hw/synth.py): every 32-bit word of a wide summary reaches ``sum_word``,
+``SummaryShell.LATENCY`` clocks after its ``sum_sel``, and the streams pass through."""
 
 import pytest
 from amaranth.hdl import Module, Signal
@@ -28,8 +28,8 @@ class _Wide(wiring.Component):
         return m
 
 
-@pytest.mark.parametrize("bits", [40, 300, 1000])
-def test_every_word_reads_out_two_clocks_after_its_select(bits):
+@pytest.mark.parametrize("bits", [40, 300, 1000, 2100])
+def test_every_word_reads_out_latency_clocks_after_its_select(bits):
     inner = _Wide(bits)
     shell = SummaryShell(inner)
     value = int.from_bytes(bytes((37 * k + 11) & 255 for k in range((bits + 7) // 8)),
@@ -44,12 +44,13 @@ def test_every_word_reads_out_two_clocks_after_its_select(bits):
         ctx.set(shell.o.ready, 1)
         assert ctx.get(shell.o.payload) == 0x5A and ctx.get(shell.o.valid) == 1
         assert ctx.get(shell.sum_valid) == 1
-        order = list(range(words))[::-1] + [0, 0]
+        lat = shell.LATENCY
+        order = list(range(words))[::-1] + [0] * lat
         for n, k in enumerate(order):
             ctx.set(shell.sum_sel, k)
             await ctx.tick()
-            if n >= 2:
-                got.setdefault(order[n - 2], ctx.get(shell.sum_word))
+            if n >= lat - 1:
+                got.setdefault(order[n - lat + 1], ctx.get(shell.sum_word))
 
     top = Module()
     top.submodules.shell = shell
