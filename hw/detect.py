@@ -156,11 +156,15 @@ class TempDiff(wiring.Component):
         n_far = Signal(16)
 
         inflight = Signal(range(3))      # frames published and not yet released
-        full = inflight == 2
+        # inflight == 2, kept in a register beside the count: the compare was the first of
+        # seven LUTs from the count into the advance's clock enables, the chip's slowest path
+        # in a routing of session 41 (docs/chip.md 6)
+        full = Signal()
         with m.If((state == END) & ~self.release):
-            m.d.sync += inflight.eq(inflight + 1)
+            m.d.sync += [inflight.eq(inflight + 1), full.eq(inflight == 1)]
         with m.Elif((state != END) & self.release):
-            m.d.sync += inflight.eq(inflight - 1)
+            m.d.sync += [inflight.eq(inflight - 1), full.eq(0)]
+        self._inflight, self._full = inflight, full          # for tests
         taking = ((state == WAIT) & ~full) | (state == IN)
         # The input beat waits in a register (a one-beat slice that keeps the full rate): the
         # pipeline advance then comes from registers only, never from the input handshake.
@@ -199,27 +203,39 @@ class TempDiff(wiring.Component):
 
         adv = Signal()                   # a pixel (real, pad or flush) enters the pipeline
         start = Signal()                 # ... and it is pixel 0 of a frame
+        # Both as one gate after the engine's ready (the late input) of terms from registers
+        # only: WAIT takes a first beat, IN a beat that is not one (a first one there closes
+        # the frame, below); PAD and FLUSH advance, and PEND once a frame is released. Written
+        # as the state machine's cases, the chain from the count and the state to the
+        # clock enables of `pos`, `px`, `py` and `row_thr` was seven LUTs deep.
+        s_wait, s_in, s_pend = (state == WAIT), (state == IN), (state == PEND)
+        g_start = Signal()
+        g_in = Signal()
+        g_free = Signal()
+        m.d.comb += [
+            g_start.eq(s_wait & ~full & r_valid & beat.first),
+            g_in.eq(s_in & r_valid & ~beat.first),
+            g_free.eq((state == PAD) | (state == FLUSH) | (s_pend & ~full)),
+            start.eq((self.o.ready & g_start) | (s_pend & ~full)),
+            adv.eq((self.o.ready & (g_start | g_in)) | g_free),
+        ]
         with m.Switch(state):
             with m.Case(WAIT):
                 with m.If(acc & beat.first):
-                    m.d.comb += [adv.eq(1), start.eq(1)]
                     m.d.sync += state.eq(Mux(beat.last, PAD if P > 1 else FLUSH, IN))
             with m.Case(IN):
                 with m.If(acc & beat.first):
                     m.d.sync += [pend.eq(1), pend_depth.eq(gated), pend_last.eq(beat.last),
                                  state.eq(PAD)]
                 with m.Elif(acc):
-                    m.d.comb += adv.eq(1)
                     with m.If(beat.last & (pos != P - 1)):
                         m.d.sync += state.eq(PAD)
                     with m.Elif(pos == P - 1):
                         m.d.sync += state.eq(FLUSH)
             with m.Case(PAD):
-                m.d.comb += adv.eq(1)
                 with m.If(pos == P - 1):
                     m.d.sync += state.eq(FLUSH)
             with m.Case(FLUSH):
-                m.d.comb += adv.eq(1)
                 m.d.sync += fl.eq(fl + 1)
                 with m.If(fl == FL - 1):
                     m.d.sync += [fl.eq(0), state.eq(DRAIN)]
@@ -240,7 +256,6 @@ class TempDiff(wiring.Component):
                                          self.counts[k].far.eq(n_far)]
             with m.Case(PEND):
                 with m.If(~full):
-                    m.d.comb += [adv.eq(1), start.eq(1)]
                     m.d.sync += [pend.eq(0),
                                  state.eq(Mux(pend_last, PAD if P > 1 else FLUSH, IN))]
 
@@ -506,6 +521,8 @@ class Select(wiring.Component):
         parity = Signal()
         have_prev = Signal()
         next_id = Signal(range(dp.max_segments + 1))
+        NUM0 = dp.max_segments > 1           # next_id = 0 is a number (0 < NONE)
+        numbered = Signal(init=NUM0)         # next_id < NONE, a register beside next_id
         overflow = Signal()
         person_n = Signal(16)
         cycles = Signal(32)
@@ -560,7 +577,7 @@ class Select(wiring.Component):
         # its segment's) are made at S2 and registered: the number goes from registers through
         # one multiplexer to the table's read address.
         hist = [(Signal(name=f"h{k}_v"), Signal(p.seg_bits, name=f"h{k}_idx"),
-                 Signal(cw, name=f"h{k}_cid")) for k in range(4)]
+                 Signal(cw, name=f"h{k}_cid"), Signal(name=f"h{k}_num")) for k in range(4)]
         s2 = stage[2]
         root3, none3 = Signal(), Signal()
         hit3 = [Signal(name=f"h{k}_hit") for k in range(4)]
@@ -568,21 +585,29 @@ class Select(wiring.Component):
                      hit3[0].eq(s3["v"] & root3 & (s3["i"] == s2["seg"]))]
         m.d.sync += [hit3[k].eq(hist[k - 1][0] & (hist[k - 1][1] == s2["seg"]))
                      for k in range(1, 4)]
-        code_t = Signal(cw)                  # the code of a pixel without a number
-        m.d.comb += code_t.eq(NONE + s3["t"])
-        numbered = next_id < NONE
+        # the code of a pixel without a number, added up at S2 (S3's stage registers follow S2's
+        # every cycle); whether S3's number is one (`cid3 < NONE`) from flags kept beside the
+        # numbers, not a compare after their multiplexers: the adder, the compare on
+        # `next_id` and the one on `cid3` were one path into `upd4` (docs/chip.md 6)
+        code_t = Signal(cw, init=NONE)
+        m.d.sync += code_t.eq(NONE + s2["t"])
         new_id = Mux(numbered, next_id, code_t)
         looked = Signal(cw)
-        m.d.comb += looked.eq(cell(cells.r_data).cid)
-        for hit, (_, _, hcid) in reversed(list(zip(hit3, hist))):   # the newest match wins
+        looked_num = Signal()
+        m.d.comb += [looked.eq(cell(cells.r_data).cid),
+                     looked_num.eq(cell(cells.r_data).cid < NONE)]
+        for hit, (_, _, hcid, hnum) in reversed(list(zip(hit3, hist))):   # the newest wins
             with m.If(hit):
-                m.d.comb += looked.eq(hcid)
+                m.d.comb += [looked.eq(hcid), looked_num.eq(hnum)]
         cid3 = Signal(cw)
         m.d.comb += cid3.eq(Mux(root3, new_id, looked))
         m.d.sync += [hist[0][0].eq(s3["v"] & root3), hist[0][1].eq(s3["i"]),
-                     hist[0][2].eq(new_id)]
-        m.d.sync += [hist[k][n].eq(hist[k - 1][n]) for k in range(1, 4) for n in range(3)]
-        upd3 = s3["v"] & ~none3 & (cid3 < NONE)
+                     hist[0][2].eq(new_id), hist[0][3].eq(numbered)]
+        m.d.sync += [hist[k][n].eq(hist[k - 1][n]) for k in range(1, 4) for n in range(4)]
+        upd3 = Signal()
+        m.d.comb += upd3.eq(s3["v"] & ~none3 & Mux(root3, numbered, looked_num))
+        self._code_t, self._cid3, self._numbered = code_t, cid3, numbered      # for tests
+        self._next_id, self._s3, self._none3, self._upd3 = next_id, s3, none3, upd3
         m.d.comb += [
             cells.w_addr.eq(s3["i"]),
             cells.w_data.eq(Cat(Mux(none3, code_t, cid3), s3["s"])),
@@ -591,7 +616,7 @@ class Select(wiring.Component):
             r_wr.en.eq(s3["v"] & root3 & numbered),
         ]
         with m.If(s3["v"] & root3 & (next_id != dp.max_segments)):
-            m.d.sync += next_id.eq(next_id + 1)
+            m.d.sync += [next_id.eq(next_id + 1), numbered.eq(next_id < NONE - 1)]
         with m.If(s3["v"] & root3 & (next_id >= NONE)):
             m.d.sync += overflow.eq(1)
 
@@ -826,7 +851,8 @@ class Select(wiring.Component):
             with m.Case(SUM):
                 with m.If(self.summary.valid & self.summary.ready):
                     m.d.sync += [sum_valid.eq(0), state.eq(COLLECT), parity.eq(~parity),
-                                 have_prev.eq(1), next_id.eq(0), overflow.eq(0)]
+                                 have_prev.eq(1), next_id.eq(0), numbered.eq(NUM0),
+                                 overflow.eq(0)]
         m.d.comb += [self.summary.valid.eq(sum_valid), self.summary.payload.eq(sum_data)]
         return m
 

@@ -621,8 +621,10 @@ class PcnnEngine(wiring.Component):
 
         # ---- ingest conversion, three stages like the frame store's read latency
         fill = ended | (started & fin.r_rdy & head.first)
-        in_depth = Mux(fill, 0, head.depth)
-        pix_s = stimulus_of(in_depth, p)
+        # the stimulus of the FIFO's word, and then the choice of the fill's (stimulus_of(0) is
+        # 0): the conversion's carry chains start at the FIFO's output register, beside the
+        # handshake that decides `fill`
+        pix_s = Mux(fill, 0, stimulus_of(head.depth, p))
         # the ingest's group slots: the lane's slot takes every cycle's pixel (INGEST, below)
         with m.Switch(lane):
             for k in range(N - 1):

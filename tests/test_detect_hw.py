@@ -95,6 +95,37 @@ def test_floor_gate_row_threshold_follows_the_row():
     assert seen["cycles"] > 1000 and seen["rows"] == set(range(p.height))
 
 
+def test_temporal_difference_full_flag_follows_its_count():
+    """The temporal difference publishes up to two frames' E maps ahead of the selection; that
+    both are taken is a register (``full``) kept beside the count, and the advance is built
+    from it: at every cycle it must equal ``inflight == 2``. A slow output keeps the selection
+    behind, so the count reaches 2 and comes back (a flag stuck at either value is seen), and
+    the results are golden's."""
+    p = P24
+    good = mover_frames(12, 24, 7, 5)
+    d, f, l = beats_of(good)
+    want = detect_stream(d, f, l, p, DP)
+    seen = {"cycles": 0, "full": 0, "falls": 0}
+
+    def watch(dut):
+        inflight, full = dut._diff._inflight, dut._diff._full
+
+        async def bench(ctx):
+            last = 0
+            async for _, _, n, fl in ctx.tick().sample(inflight, full):
+                seen["cycles"] += 1
+                assert fl == (n == 2), f"cycle {seen['cycles']}: inflight {n}, full {fl}"
+                seen["full"] += fl
+                seen["falls"] += last and not fl
+                last = fl
+        return bench
+
+    out, sums, _ = AmaranthSim("detect", p, dp=DP).run(d, f, l, len(want[0]), watch=watch,
+                                                       in_gap=0.05, out_stall=0.7, seed=3)
+    check(split_results(out, sums, p), want, p, DP)
+    assert seen["cycles"] > 1000 and seen["full"] > 100 and seen["falls"] >= 2
+
+
 def test_stores_without_rw_check_never_use_a_read_at_a_landing_write(monkeypatch):
     """Every frame-sized store of the detection top, and the selection's segment table, is
     built without Yosys' read-before-write emulation (``rw_check=False``, ``unchecked_memory``:
@@ -213,6 +244,58 @@ def test_segment_overflow_is_flagged():
     want = detect_stream(*b, p, dp)
     assert want[2][0].overflow
     check(run_amaranth(p, dp, *b, len(frames)), want, p, dp)
+
+
+def test_selection_number_flags_follow_their_values():
+    """The selection keeps, beside the next segment number, whether it is one (``numbered``:
+    ``next_id < NONE``, false once the numbers run out), and adds up a numberless pixel's code
+    (``NONE + T``) a stage early, and decides a pixel's table update from such flags: at every
+    cycle each must equal what it stands for (the update: a valid pixel of a segment whose
+    code is a number). A frame with more segments than numbers (the flag falls), one with a
+    few (it comes back), and another with too many; the results golden's."""
+    p = DEFAULT.replace(width=32, height=20)
+    dp = DP.replace(floor=(), max_segments=64)
+    none = dp.max_segments - 1
+    rng = np.random.default_rng(8)
+    frames = []
+    for k in range(3):
+        d = np.zeros((20, 32), np.uint16)
+        if k == 1:
+            d[:] = 2000
+            d[5:12, 8:20] = 1500
+        else:
+            d[::2, ::2] = rng.integers(800, 4000, (10, 16))
+            d[1::2, 1::2] = rng.integers(800, 4000, (10, 16))
+        frames.append(d)
+    b = beats_of(frames)
+    want = detect_stream(*b, p, dp)
+    assert [w.overflow for w in want[2]] == [True, False, True]
+    seen = {"cycles": 0, "off": 0, "back": 0, "upd": 0}
+
+    def watch(dut):
+        sel = dut._select
+
+        async def bench(ctx):
+            was_off = False
+            async for _, _, nid, num, code, t3, v3, none3, cid3, upd3 in ctx.tick().sample(
+                    sel._next_id, sel._numbered, sel._code_t, sel._s3["t"], sel._s3["v"],
+                    sel._none3, sel._cid3, sel._upd3):
+                seen["cycles"] += 1
+                c = seen["cycles"]
+                assert num == (nid < none), f"cycle {c}: next_id {nid}, flag {num}"
+                assert code == none + t3, f"cycle {c}: code {code}, T {t3}"
+                assert upd3 == (v3 and not none3 and cid3 < none), f"cycle {c}: update {upd3}"
+                seen["upd"] += upd3
+                seen["off"] += not num
+                seen["back"] += was_off and num
+                was_off = not num
+        return bench
+
+    out, sums, _ = AmaranthSim("detect", p, dp=dp).run(*b, len(frames), watch=watch,
+                                                       in_gap=0.1, out_stall=0.2, seed=5)
+    check(split_results(out, sums, p), want, p, dp)
+    assert seen["cycles"] > 1000 and seen["off"] > 100 and seen["back"] >= 1
+    assert seen["upd"] > 100
 
 
 def test_components_check_their_parameters():
