@@ -85,6 +85,15 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: **88.21 MHz**, seed 8 (estimate 74.98) at weight 40 and an 89 MHz target, the figure below
 #: (``pcnnpose synth --top top --freq 89 --seeds 8 --tmg-ripup --timing-weight 40``, 8 min;
 #: 87.54 at 88, at 90 routed until stopped; docs/chip.md 6, "Session 40").
+#: Session 41: the box sum and the summed-area table's bank multiplexer in two stages each,
+#: the shell's word select in three levels, the PCNN ingest's slots without the handshake,
+#: the selection's table and the ROI map without the emulation, the line buffers' LUT RAM
+#: banks registered before their multiplexer (netlist ``7aa2c2b2237f003b``: 89.87 MHz, seed
+#: 3 at 90), then TempDiff's advance and the selection's number flags from registers (netlist
+#: ``top-LFE5U-85F-4dc0f9006f4a580e``, 19198 LUTs, 16278 FFs, 195 block RAMs): **93.32
+#: MHz**, seed 3 (estimate 82.10) at weight 40 and a 91 MHz target, the figure below
+#: (``pcnnpose synth --top top --freq 91 --seeds 3 --tmg-ripup --timing-weight 40``, 15 min;
+#: docs/chip.md 6, "Session 41").
 #: ``("pcnn", 2)``: the PCNN engine alone with two lanes, session 36 (netlist
 #: ``pcnn-LFE5U-85F-ddbfe423f0610b4c``): 89.06 MHz, seed 4 at 100 MHz with the rip-up
 #: (``pcnnpose synth --top pcnn --lanes 2 --seeds 4 --tmg-ripup``; seed 2 85.07, seed 1 without
@@ -99,8 +108,12 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: ``pcnn-LFE5U-85F-e5efe56915b21018``, 3991 LUTs, 3819 FFs): seeds 1 and 2 at 100 MHz with the
 #: rip-up 97.31 and **99.83**, the figure (``pcnnpose synth --top pcnn --lanes 2 --seeds 1,2
 #: --tmg-ripup``, 5 min); seed 2 at 102 96.73, seed 3 at 102 failed to route the clock.
-MEASURED_FMAX_MHZ = {("pcnn", 2): 99.83, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 88.21}
+#: Session 41 changed it again (the ingest's slots, the line buffers' LUT-RAM banks; netlist
+#: ``pcnn-LFE5U-85F-41d50b1370a9474b``, 5367 LUTs, 4227 FFs, 46 block RAMs): seed 2 at 100 MHz
+#: with the rip-up **98.86**, the figure (``pcnnpose synth --top pcnn --lanes 2 --seeds 2
+#: --tmg-ripup``, 4 min; one endpoint over 10 ns, the shell's `fin.r_rdy`).
+MEASURED_FMAX_MHZ = {("pcnn", 2): 98.86, ("detect", 2): 72.7, ("parts", 2): 72.1,
+                     ("top", 2): 75.82, ("top", 4): 93.32}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
