@@ -91,9 +91,9 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: banks registered before their multiplexer (netlist ``7aa2c2b2237f003b``: 89.87 MHz, seed
 #: 3 at 90), then TempDiff's advance and the selection's number flags from registers (netlist
 #: ``top-LFE5U-85F-4dc0f9006f4a580e``, 19198 LUTs, 16278 FFs, 195 block RAMs): seed 3
-#: (estimate 82.10) at weight 40 93.32 MHz at a 91 MHz target, and **94.39 MHz** at 94
-#: (timing met), the figure below (``pcnnpose synth --top top --freq 94 --seeds 3 --tmg-ripup
-#: --timing-weight 40``, 8 min; docs/chip.md 6, "Session 41").
+#: (estimate 82.10) at weight 40: 93.32 MHz at a 91 MHz target, 94.39 at 94 (timing met), and
+#: **97.61 MHz** at 98, the figure below (``pcnnpose synth --top top --freq 98
+#: --seeds 3 --tmg-ripup --timing-weight 40``, 7.5 min; docs/chip.md 6, "Session 41").
 #: ``("pcnn", 2)``: the PCNN engine alone with two lanes, session 36 (netlist
 #: ``pcnn-LFE5U-85F-ddbfe423f0610b4c``): 89.06 MHz, seed 4 at 100 MHz with the rip-up
 #: (``pcnnpose synth --top pcnn --lanes 2 --seeds 4 --tmg-ripup``; seed 2 85.07, seed 1 without
@@ -113,7 +113,7 @@ __all__ = ["DEVICES", "ECP5", "ROUTERS", "TMG_RIPUP", "synthesize", "SummaryShel
 #: with the rip-up **98.86**, the figure (``pcnnpose synth --top pcnn --lanes 2 --seeds 2
 #: --tmg-ripup``, 4 min; one endpoint over 10 ns, the shell's `fin.r_rdy`).
 MEASURED_FMAX_MHZ = {("pcnn", 2): 98.86, ("detect", 2): 72.7, ("parts", 2): 72.1,
-                     ("top", 2): 75.82, ("top", 4): 94.39}
+                     ("top", 2): 75.82, ("top", 4): 97.61}
 
 #: The (depth, width) aspect ratios of the ECP5's 18 Kbit block RAM, DP16KD.
 DP16KD_MODES = ((16384, 1), (8192, 2), (4096, 4), (2048, 9), (1024, 18), (512, 36))
